@@ -1,0 +1,29 @@
+"""Exception types, one per kind of user mistake. Messages name the path or field and the fix."""
+
+
+class GSFFError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class InputFileError(GSFFError, ValueError):
+    """A user's input file is missing, truncated, of an unknown format or holds bad values."""
+
+
+class InvalidGaussiansError(GSFFError, ValueError):
+    """A set of Gaussians has non-finite values, zero quaternions or fields of inconsistent length."""
+
+
+class UnsupportedCameraError(GSFFError, ValueError):
+    """A camera model this package cannot use (or cannot undistort)."""
+
+
+class NameMismatchError(GSFFError, ValueError):
+    """Image names in two inputs do not match (a query list and its images, results and ground truth)."""
+
+
+class FrameMismatchError(GSFFError, ValueError):
+    """Gaussians and COLMAP cameras clearly live in different coordinate frames."""
+
+
+class MapFormatError(GSFFError, ValueError):
+    """A map folder is incomplete, of another version, or made with another feature extractor."""
