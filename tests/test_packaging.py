@@ -1,0 +1,54 @@
+"""The distribution maps adapters/ and eval/ to gsff_plugin.adapters / gsff_plugin.eval in every install mode."""
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_editable_install_maps_subpackages():
+    import gsff_plugin.adapters
+    import gsff_plugin.eval
+
+    assert Path(gsff_plugin.adapters.__file__).resolve() == ROOT / "adapters" / "__init__.py"
+    assert Path(gsff_plugin.eval.__file__).resolve() == ROOT / "eval" / "__init__.py"
+
+
+@pytest.mark.slow
+def test_wheel_holds_subpackages_and_imports_from_a_normal_install(tmp_path):
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        check=True,
+    )
+    (wheel,) = tmp_path.glob("gsff_plugin-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    for module in ("gsff_plugin/__init__.py", "gsff_plugin/adapters/__init__.py", "gsff_plugin/eval/__init__.py",
+                   "gsff_plugin/cli/__init__.py"):
+        assert module in names
+    assert not any(name.startswith(("adapters/", "eval/", "tests/")) for name in names)
+
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target), str(wheel)],
+                   check=True)
+    # -S: no site-packages, so neither the editable finder nor the checkout can answer the import.
+    probe = ("import importlib.util as u; "
+             "print(u.find_spec('gsff_plugin.adapters').origin); print(u.find_spec('gsff_plugin.eval').origin)")
+    out = subprocess.run([sys.executable, "-S", "-c", probe], cwd=tmp_path, env={"PYTHONPATH": str(target)},
+                         check=True, capture_output=True, text=True).stdout.split()
+    assert out == [str(target / "gsff_plugin" / "adapters" / "__init__.py"),
+                   str(target / "gsff_plugin" / "eval" / "__init__.py")]
+
+
+def test_cli_version_and_help():
+    from gsff_plugin import __version__
+
+    gsff = Path(sys.executable).parent / "gsff"  # the console script of this environment
+    out = subprocess.run([str(gsff), "--version"], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == f"gsff-plugin {__version__}"
+    help_text = subprocess.run([sys.executable, "-m", "gsff_plugin", "--help"], capture_output=True, text=True,
+                               check=True).stdout
+    assert "usage: gsff" in help_text
