@@ -27,3 +27,7 @@ class FrameMismatchError(GSFFError, ValueError):
 
 class MapFormatError(GSFFError, ValueError):
     """A map folder is incomplete, of another version, or made with another feature extractor."""
+
+
+class InvalidConfigError(GSFFError, ValueError):
+    """A build or localization setting out of its valid range (names the setting and the valid range)."""
