@@ -31,3 +31,7 @@ class MapFormatError(GSFFError, ValueError):
 
 class InvalidConfigError(GSFFError, ValueError):
     """A build or localization setting out of its valid range (names the setting and the valid range)."""
+
+
+class OutputExistsError(GSFFError, FileExistsError):
+    """An output path already exists and the caller did not ask to overwrite it."""
