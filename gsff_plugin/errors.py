@@ -35,3 +35,7 @@ class InvalidConfigError(GSFFError, ValueError):
 
 class OutputExistsError(GSFFError, FileExistsError):
     """An output path already exists and the caller did not ask to overwrite it."""
+
+
+class InvalidViewError(GSFFError, ValueError):
+    """A view's intrinsics, pose or size cannot be rasterized (non-finite, skewed, not a rotation, size <= 0)."""
