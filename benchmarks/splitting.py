@@ -1,0 +1,55 @@
+"""Time split_gaussians on random Gaussians (default 1M, SH degree 3) on the CPU or a given device.
+
+Usage: python benchmarks/splitting.py [--num 1000000] [--sh-degree 3] [--device cpu] [--repeats 5]
+Prints the best and median wall time of the split (the paper: 1M Gaussians in under 1 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.splitting import split_gaussians
+
+
+def random_gaussians(num: int, sh_degree: int, device: str, seed: int = 0) -> Gaussians:
+    generator = torch.Generator().manual_seed(seed)
+    return Gaussians(
+        means=torch.randn(num, 3, generator=generator),
+        quats=torch.randn(num, 4, generator=generator),
+        log_scales=torch.randn(num, 3, generator=generator) - 3.0,
+        opacity_logits=torch.randn(num, generator=generator),
+        sh=torch.randn(num, (sh_degree + 1) ** 2, 3, generator=generator),
+    ).to(device)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num", type=int, default=1_000_000)
+    parser.add_argument("--sh-degree", type=int, default=3)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    gaussians = random_gaussians(args.num, args.sh_degree, args.device)
+    split_gaussians(gaussians)  # warm-up
+    times = []
+    for _ in range(args.repeats):
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        split_gaussians(gaussians)
+        if args.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    print(
+        f"split_gaussians: {args.num:,} Gaussians (SH degree {args.sh_degree}) on {args.device}, "
+        f"{torch.get_num_threads()} threads: best {min(times):.3f} s, median {statistics.median(times):.3f} s"
+    )
+
+
+if __name__ == "__main__":
+    main()
