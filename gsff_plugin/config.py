@@ -1,0 +1,93 @@
+"""Map-building settings: a frozen dataclass with named presets, saved with every map (``build.json``).
+
+Presets (``BuildConfig.preset(name, **overrides)``):
+- ``split``: SplitGS-Loc as in the paper: tau 0.1, beta 1.4, 2 x 16384 anchors on parent centres, k 32.
+- ``plug``: PlugGS-Loc: tau 0.1, 16384 anchors, k 32 (beta unused).
+- ``split-fast`` / ``plug-fast``: the same method with a lighter feature extractor and a 480 px working size
+  (feature registration is the slowest stage of a build: the paper's Table A1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from .errors import InvalidConfigError
+from .splitting import check_beta
+
+METHODS = ("split", "plug")
+PLUG_ANCHORS = 16384
+"""STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Settings of one map build.
+
+    - ``method``: "split" (SplitGS-Loc) or "plug" (PlugGS-Loc).
+    - ``tau``: composition-weight threshold in (0, 1].
+    - ``beta``: side offset of the split children in units of the major-axis scale, in (0, sqrt 3).
+    - ``anchors``: number of random anchors of the sampling (drawn among parents for "split").
+    - ``k``: Gaussians per anchor group; ``seed``: seed of the anchor draw.
+    - ``max_size``: longest image edge of the working resolution in pixels.
+    - ``extractor``: feature extractor name (``gsff_plugin.features``).
+    - ``backend``: rasterizer backend name (``gsff_plugin.raster``; "auto" picks by device).
+    """
+
+    method: str = "split"
+    tau: float = 0.1
+    beta: float = 1.4
+    anchors: int = 2 * PLUG_ANCHORS
+    k: int = 32
+    seed: int = 0
+    max_size: int = 640
+    extractor: str = "aliked-n16"
+    backend: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InvalidConfigError(f"method = {self.method!r} is unknown; use one of {', '.join(METHODS)}")
+        if not 0.0 < self.tau <= 1.0:
+            raise InvalidConfigError(f"tau = {self.tau} is outside (0, 1]; the paper uses 0.1")
+        check_beta(self.beta)
+        for name in ("anchors", "k", "max_size"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InvalidConfigError(f"{name} = {value!r} must be a positive integer")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise InvalidConfigError(f"seed = {self.seed!r} must be an integer")
+        for name in ("extractor", "backend"):
+            value = getattr(self, name)
+            if not isinstance(value, str) or not value:
+                raise InvalidConfigError(f"{name} = {value!r} must be a non-empty name")
+
+    @staticmethod
+    def preset(name: str, **overrides: Any) -> BuildConfig:
+        """The named preset (``split``, ``plug``, ``split-fast``, ``plug-fast``) with some fields replaced."""
+        if name not in PRESETS:
+            raise InvalidConfigError(f"preset {name!r} is unknown; use one of {', '.join(PRESETS)}")
+        return replace(PRESETS[name], **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict of every field."""
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(values: dict[str, Any]) -> BuildConfig:
+        """Inverse of ``to_dict``; unknown keys are an error, missing keys take the defaults."""
+        known = {f.name for f in fields(BuildConfig)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise InvalidConfigError(f"unknown build setting(s) {unknown}; known settings: {sorted(known)}")
+        return BuildConfig(**values)
+
+    def __str__(self) -> str:
+        return "\n".join(f"{f.name:>10}: {getattr(self, f.name)}" for f in fields(self))
+
+
+PRESETS: dict[str, BuildConfig] = {
+    "split": BuildConfig(method="split", anchors=2 * PLUG_ANCHORS),
+    "plug": BuildConfig(method="plug", anchors=PLUG_ANCHORS),
+    "split-fast": BuildConfig(method="split", anchors=2 * PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
+    "plug-fast": BuildConfig(method="plug", anchors=PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
+}
