@@ -1,0 +1,336 @@
+"""The map folder: write a ``GSFFMap`` for pycolmap / hloc and read it back without the 3DGS or the images.
+
+Layout (``FORMAT_VERSION`` 1), everything at the map's working resolution:
+- ``sparse/``: COLMAP binary model. One PINHOLE camera per distinct (K, width, height); image id = view
+  index + 1, named as the view. Image keypoints are the argmax pixels (COLMAP convention) of the map points
+  seen in that view, ordered by map row; points3D are the map points (ids = ``point_ids``, xyz, rgb) with one
+  track element per observation.
+- ``descriptors.h5``: datasets ``point3D_ids (M,) int64``, ``xyz (M,3) float64``,
+  ``descriptors (M,D) float16``, ``scores (M,) float32``, ``parent_ids (M,) int64``,
+  ``rgb (M,3) uint8``; attrs ``format_version``, ``extractor``, ``max_size``.
+- ``features.h5`` (hloc layout): a group per image name (a '/' in a name nests groups) with ``keypoints (N,2)
+  float32`` (hloc convention = COLMAP - 0.5), ``descriptors (D,N) float16`` (the map points' descriptors),
+  ``scores (N,) float32`` (the observation weights), ``image_size (2,) int64`` (w, h). Keypoint i is the
+  COLMAP image's point2D i.
+- ``build.json``: format and package versions, extractor, max_size, counts, map size, the views' source image
+  paths and sizes, and the map's ``config`` and ``stats`` (numpy values made JSON-native).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pycolmap
+
+from .. import __version__, logger
+from ..errors import MapFormatError, OutputExistsError
+from ..gsff_map import GSFFMap, Observations
+from ..views import View
+from .atomic import atomic_folder
+
+FORMAT_VERSION = 1
+SPARSE_DIR = "sparse"
+DESCRIPTORS_FILE = "descriptors.h5"
+FEATURES_FILE = "features.h5"
+BUILD_FILE = "build.json"
+SPARSE_FILES = ("cameras.bin", "images.bin", "points3D.bin")
+HLOC_OFFSET = 0.5
+"""hloc keypoint = COLMAP pixel coordinate - 0.5."""
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"build.json: cannot store a {type(value).__name__} ({value!r}); use JSON-able values")
+
+
+def _keypoint_indices(observations: Observations, num_views: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per entry, its index among its view's keypoints (ordered by map row), and each view's entry order."""
+    order = np.argsort(observations.view_ids, kind="stable")
+    counts = np.bincount(observations.view_ids, minlength=num_views)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    index = np.empty(len(observations), dtype=np.int64)
+    index[order] = np.arange(len(observations)) - np.repeat(starts, counts)
+    return index, np.split(order, np.cumsum(counts)[:-1])
+
+
+def _pinhole_params(view: View) -> tuple[float, float, float, float]:
+    K = np.asarray(view.K, dtype=np.float64)
+    if K[0, 1] != 0 or np.any(K[1, :1] != 0) or np.any(K[2] != (0, 0, 1)):
+        raise MapFormatError(
+            f"view {view.name}: K {K.tolist()} is not a pinhole matrix (no skew, last row 0 0 1)"
+        )
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+
+def _build_reconstruction(
+    gsff_map: GSFFMap, kp_index: np.ndarray, view_entries: list
+) -> pycolmap.Reconstruction:
+    obs = gsff_map.observations
+    rec = pycolmap.Reconstruction()
+    camera_ids: dict[tuple, int] = {}
+    for image_id, (view, entries) in enumerate(zip(gsff_map.views, view_entries, strict=True), start=1):
+        key = (*_pinhole_params(view), view.width, view.height)
+        if key not in camera_ids:
+            camera = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height, params=key[:4])
+            camera.camera_id = camera_ids[key] = len(camera_ids) + 1
+            rec.add_camera_with_trivial_rig(camera)
+        image = pycolmap.Image(
+            name=view.name, camera_id=camera_ids[key], image_id=image_id, keypoints=obs.pixels_xy[entries]
+        )
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(view.cam_from_world)[:3, :4]))
+    image_ids = (obs.view_ids + 1).tolist()
+    kp_list = kp_index.tolist()
+    offsets = obs.offsets.tolist()
+    for row, point_id in enumerate(gsff_map.point_ids.tolist()):
+        track = pycolmap.Track(
+            [pycolmap.TrackElement(image_ids[e], kp_list[e]) for e in range(offsets[row], offsets[row + 1])]
+        )
+        point = pycolmap.Point3D(xyz=gsff_map.xyz[row], track=track, color=gsff_map.rgb[row])
+        rec.add_point3D_with_id(point_id, point)
+    return rec
+
+
+def _write_descriptors(path: Path, gsff_map: GSFFMap) -> None:
+    with h5py.File(path, "w") as f:
+        f.create_dataset("point3D_ids", data=gsff_map.point_ids)
+        f.create_dataset("xyz", data=gsff_map.xyz)
+        f.create_dataset("descriptors", data=gsff_map.descriptors.astype(np.float16))
+        f.create_dataset("scores", data=gsff_map.scores)
+        f.create_dataset("parent_ids", data=gsff_map.parent_ids)
+        f.create_dataset("rgb", data=gsff_map.rgb)
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["extractor"] = gsff_map.extractor
+        f.attrs["max_size"] = gsff_map.max_size
+
+
+def _write_features(path: Path, gsff_map: GSFFMap, view_entries: list) -> None:
+    obs = gsff_map.observations
+    rows = obs.point_rows
+    with h5py.File(path, "w") as f:
+        for view, entries in zip(gsff_map.views, view_entries, strict=True):
+            group = f.create_group(view.name)
+            group.create_dataset("keypoints", data=(obs.pixels_xy[entries] - HLOC_OFFSET).astype(np.float32))
+            group.create_dataset("descriptors", data=gsff_map.descriptors[rows[entries]].T.astype(np.float16))
+            group.create_dataset("scores", data=obs.weights[entries])
+            group.create_dataset("image_size", data=np.array([view.width, view.height], dtype=np.int64))
+
+
+def _build_record(gsff_map: GSFFMap) -> dict:
+    obs = gsff_map.observations
+    return {
+        "format_version": FORMAT_VERSION,
+        "package_version": __version__,
+        "extractor": gsff_map.extractor,
+        "max_size": gsff_map.max_size,
+        "descriptor_dim": gsff_map.descriptor_dim,
+        "counts": {"points": len(gsff_map), "views": len(gsff_map.views), "observations": len(obs)},
+        "map_size_mb": gsff_map.size_mb(),
+        "mean_track_length": float(obs.counts.mean()) if len(gsff_map) else 0.0,
+        "views": [
+            {"name": v.name, "image_path": str(v.image_path), "source_size": v.source_size}
+            for v in gsff_map.views
+        ],
+        "config": gsff_map.config,
+        "stats": gsff_map.stats,
+    }
+
+
+def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -> Path:
+    """Write ``gsff_map`` as a map folder at ``out_dir`` (layout in the module docstring), atomically.
+
+    The map needs ``views`` and ``observations`` with at least one observation per point (every point3D gets
+    a track). An existing ``out_dir`` is an error unless ``overwrite`` (then only a map folder or an empty
+    folder is replaced). A failure leaves neither ``out_dir`` nor a temporary behind. Returns ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    obs = gsff_map.observations
+    if obs is None or not gsff_map.views:
+        raise MapFormatError("write_map: the map has no views / observations; a map folder needs tracks")
+    if np.any(obs.counts == 0):
+        rows = np.flatnonzero(obs.counts == 0)
+        raise MapFormatError(
+            f"write_map: {len(rows)} points have no observation "
+            f"(first ids {gsff_map.point_ids[rows[:5]].tolist()}); "
+            "drop points whose weight set is empty before export"
+        )
+    if overwrite and out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / BUILD_FILE).is_file():
+        raise OutputExistsError(
+            f"{out_dir} exists and is not a map folder (no {BUILD_FILE}); refusing to replace it"
+        )
+    record = json.dumps(_build_record(gsff_map), indent=2, default=_json_default) + "\n"
+    kp_index, view_entries = _keypoint_indices(obs, len(gsff_map.views))
+    with atomic_folder(out_dir, overwrite=overwrite) as tmp:
+        rec = _build_reconstruction(gsff_map, kp_index, view_entries)
+        (tmp / SPARSE_DIR).mkdir()
+        rec.write(tmp / SPARSE_DIR)
+        _write_descriptors(tmp / DESCRIPTORS_FILE, gsff_map)
+        _write_features(tmp / FEATURES_FILE, gsff_map, view_entries)
+        (tmp / BUILD_FILE).write_text(record, encoding="utf-8")
+    logger.info(
+        "wrote map %s: %d points, %d views, %.2f MB",
+        out_dir,
+        len(gsff_map),
+        len(gsff_map.views),
+        gsff_map.size_mb(),
+    )
+    return out_dir
+
+
+def _rebuild(folder: Path) -> str:
+    return f"rebuild it (gsff build ... --out {folder})"
+
+
+def _require(path: Path, folder: Path) -> Path:
+    if not path.exists():
+        raise MapFormatError(f"{path} is missing: {folder} is not a complete map folder; {_rebuild(folder)}")
+    return path
+
+
+def _check_version(version, path: Path, folder: Path) -> None:
+    if version != FORMAT_VERSION:
+        raise MapFormatError(
+            f"{path}: map format version {version}, this gsff-plugin ({__version__}) reads version "
+            f"{FORMAT_VERSION}; "
+            f"{_rebuild(folder)} or use the gsff-plugin that wrote it"
+        )
+
+
+def _read_views(rec: pycolmap.Reconstruction, record: dict) -> list[View]:
+    extra = {v["name"]: v for v in record.get("views", [])}
+    views = []
+    for image_id in sorted(rec.images):
+        image = rec.image(image_id)
+        camera = rec.camera(image.camera_id)
+        cam_from_world = np.eye(4)
+        cam_from_world[:3] = image.cam_from_world().matrix()
+        info = extra.get(image.name, {})
+        source_size = info.get("source_size")
+        views.append(
+            View(
+                name=image.name,
+                image_path=Path(info.get("image_path", image.name)),
+                K=np.asarray(camera.calibration_matrix(), dtype=np.float64),
+                cam_from_world=cam_from_world,
+                width=int(camera.width),
+                height=int(camera.height),
+                source_size=None if source_size is None else tuple(source_size),
+            )
+        )
+    return views
+
+
+def _read_observations(
+    rec: pycolmap.Reconstruction, features_path: Path, point_ids: np.ndarray
+) -> Observations:
+    """Tracks from the COLMAP images' points2D (xy, point3D id), weights from features.h5 ``scores``."""
+    id_order = np.argsort(point_ids)
+    rows, view_ids, pixels, weights = [], [], [], []
+    with h5py.File(features_path, "r") as f:
+        for view_index, image_id in enumerate(sorted(rec.images)):
+            image = rec.image(image_id)
+            pairs = [(p.xy, p.point3D_id if p.has_point3D() else -1) for p in image.points2D]
+            xy = np.array([p[0] for p in pairs], dtype=np.float64).reshape(-1, 2)
+            ids = np.array([p[1] for p in pairs], dtype=np.int64)
+            key = f"{image.name}/scores"
+            if key not in f or len(f[key]) != len(ids):
+                raise MapFormatError(
+                    f"{features_path}: no scores matching the {len(ids)} keypoints of {image.name}"
+                )
+            found = np.searchsorted(point_ids, ids, sorter=id_order).clip(max=len(point_ids) - 1)
+            if len(ids) and not np.array_equal(point_ids[id_order[found]], ids):
+                raise MapFormatError(
+                    f"{features_path.parent}: {image.name} has keypoints of unknown point3D ids"
+                )
+            rows.append(id_order[found])
+            view_ids.append(np.full(len(ids), view_index))
+            pixels.append(xy)
+            weights.append(np.asarray(f[key], dtype=np.float32))
+    rows, view_ids = (
+        np.concatenate(rows or [[]]).astype(np.int64),
+        np.concatenate(view_ids or [[]]).astype(np.int64),
+    )
+    order = np.lexsort((view_ids, rows))
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(point_ids)))])
+    return Observations(
+        offsets,
+        view_ids[order],
+        np.concatenate(pixels or [np.zeros((0, 2))])[order],
+        np.concatenate(weights or [[]])[order],
+    )
+
+
+def read_map(folder: str | Path, expected_extractor: str | None = None, with_tracks: bool = True) -> GSFFMap:
+    """Read a map folder written by ``write_map``. Needs neither the 3DGS nor the images.
+
+    Descriptors come back as float32 rows re-normalised after their float16 storage. ``with_tracks=False``
+    skips the observations (faster for large maps; localization does not need them). A missing file, another
+    format version, or (when ``expected_extractor`` is given) another extractor raises ``MapFormatError``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MapFormatError(f"{folder}: no such map folder; build one (gsff build ... --out {folder})")
+    build_path = _require(folder / BUILD_FILE, folder)
+    descriptors_path = _require(folder / DESCRIPTORS_FILE, folder)
+    sparse = _require(folder / SPARSE_DIR, folder)
+    for name in SPARSE_FILES:
+        _require(sparse / name, folder)
+    features_path = _require(folder / FEATURES_FILE, folder) if with_tracks else None
+    try:
+        record = json.loads(build_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise MapFormatError(f"{build_path}: unreadable ({error}); {_rebuild(folder)}") from error
+    _check_version(record.get("format_version"), build_path, folder)
+    try:
+        with h5py.File(descriptors_path, "r") as f:
+            _check_version(f.attrs.get("format_version"), descriptors_path, folder)
+            extractor, max_size = str(f.attrs["extractor"]), int(f.attrs["max_size"])
+            arrays = {
+                k: f[k][()] for k in ("point3D_ids", "xyz", "descriptors", "scores", "parent_ids", "rgb")
+            }
+    except (OSError, KeyError) as error:
+        raise MapFormatError(
+            f"{descriptors_path}: unreadable or incomplete ({error}); {_rebuild(folder)}"
+        ) from error
+    if expected_extractor is not None and extractor != expected_extractor:
+        raise MapFormatError(
+            f"{folder}: the map was built with extractor {extractor!r}, but {expected_extractor!r} was asked "
+            "for; "
+            f"use --features {extractor} or rebuild the map with --features {expected_extractor}"
+        )
+    descriptors = arrays["descriptors"].astype(np.float32)
+    if descriptors.ndim == 2 and len(descriptors):
+        descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-12)
+    try:
+        rec = pycolmap.Reconstruction(sparse)
+    except Exception as error:  # pycolmap raises plain RuntimeError / ValueError on unreadable files
+        raise MapFormatError(f"{sparse}: unreadable COLMAP model ({error}); {_rebuild(folder)}") from error
+    point_ids = np.asarray(arrays["point3D_ids"], dtype=np.int64)
+    if not np.array_equal(np.sort(point_ids), np.array(sorted(rec.point3D_ids()), dtype=np.int64)):
+        raise MapFormatError(
+            f"{folder}: {DESCRIPTORS_FILE} and {SPARSE_DIR}/ hold different point3D ids; {_rebuild(folder)}"
+        )
+    try:
+        return GSFFMap(
+            point_ids=point_ids,
+            xyz=arrays["xyz"],
+            descriptors=descriptors,
+            scores=arrays["scores"],
+            parent_ids=arrays["parent_ids"],
+            rgb=arrays["rgb"],
+            extractor=extractor,
+            max_size=max_size,
+            views=_read_views(rec, record),
+            observations=_read_observations(rec, features_path, point_ids) if with_tracks else None,
+            config=record.get("config", {}),
+            stats=record.get("stats", {}),
+        )
+    except MapFormatError as error:
+        raise MapFormatError(f"{folder}: {error}; {_rebuild(folder)}") from error
