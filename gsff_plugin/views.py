@@ -21,6 +21,9 @@ class View:
     ``K (3,3)`` float64 intrinsics in COLMAP's pixel convention; ``cam_from_world (4,4)`` float64
     world-to-camera (``p_cam = R p_world + t``); ``width``/``height`` in pixels of the working resolution.
     ``image_path`` is the original file; ``source_size`` is its (width, height) before resizing.
+    ``distortion`` holds the source camera's OpenCV distortion coefficients ``(k1, k2, p1, p2)`` (dimensionless,
+    in normalised camera coordinates, so valid at any resolution); empty for a pinhole camera. ``K`` is then the
+    pinhole camera the image is undistorted to (the camera's own focal length and principal point).
     """
 
     name: str
@@ -30,6 +33,7 @@ class View:
     width: int
     height: int
     source_size: tuple[int, int] | None = None
+    distortion: tuple[float, ...] = ()
 
     @property
     def camera_center(self) -> np.ndarray:
