@@ -47,8 +47,10 @@ def test_quaternion_to_matrix_matches_rodrigues():
     assert torch.allclose(quaternion_to_matrix(quats * 7.5), axis_angle_matrix(axes, angles), atol=1e-12)
 
 
-@pytest.mark.parametrize("angle_range", [(0.0, math.pi), (math.pi - 1e-3, math.pi), (math.pi - 1e-7, math.pi)],
-                         ids=["any", "near-180", "180"])
+ANGLE_RANGES = [(0.0, math.pi), (math.pi - 1e-3, math.pi), (math.pi - 1e-7, math.pi)]
+
+
+@pytest.mark.parametrize("angle_range", ANGLE_RANGES, ids=["any", "near-180", "180"])
 def test_matrix_to_quaternion_inverts_quaternion_to_matrix(angle_range):
     gen = torch.Generator().manual_seed(3)
     axes = torch.randn(1000, 3, dtype=torch.float64, generator=gen)
