@@ -16,6 +16,7 @@ from .. import __version__, logger
 from ..errors import GSFFError
 
 SUBCOMMAND_MODULES = [
+    "eval",
 ]
 """Module names (in this package) of the subcommands, in the order ``gsff --help`` lists them."""
 
