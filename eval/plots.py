@@ -35,7 +35,7 @@ def error_colors(t_err_m: np.ndarray, r_err_deg: np.ndarray) -> np.ndarray:
 def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean (3,) and the two principal directions (2,3) of (N,3) points (largest spread first)."""
     mean = points.mean(axis=0)
-    _, _, directions = np.linalg.svd(points - mean, full_matrices=False)
+    _, _, directions = np.linalg.svd(points - mean)  # full (3,3): two axes even for one or two points
     return mean, directions[:2]
 
 
