@@ -1,0 +1,68 @@
+"""Images for a ``View``: read, resized to the working resolution and undistorted to the view's pinhole ``K``.
+
+Order: the file is resized (cv2.INTER_AREA) to ``view.width x view.height``, then, for a camera with
+distortion, resampled (bilinear, black outside) through ``cv2.initUndistortRectifyMap`` with the view's
+coefficients and ``K`` as both the distorted camera's and the new camera's matrix. Distortion acts on
+normalised coordinates, so the coefficients hold at any resolution. OpenCV puts pixel centres at integers,
+COLMAP at +0.5: the matrices handed to OpenCV have their principal point moved by -0.5.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from gsff_plugin.errors import InputFileError
+from gsff_plugin.views import View
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """(H,W,3) uint8 RGB of an image file as stored (EXIF orientation ignored, like COLMAP)."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    if image is None:
+        raise InputFileError(f"{path}: cannot read the image (missing, unreadable or not an image file)")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def load_image(view: View) -> torch.Tensor:
+    """(3, view.height, view.width) float32 RGB in [0, 1] matching ``view.K`` (see the module docstring)."""
+    image = read_rgb(view.image_path)
+    height, width = image.shape[:2]
+    reference = view.source_size or (view.width, view.height)
+    if abs(width * reference[1] - height * reference[0]) > 0.01 * width * reference[1]:
+        raise InputFileError(
+            f"{view.image_path}: image is {width}x{height} but its camera is {reference[0]}x{reference[1]} "
+            "(different aspect ratio): wrong images folder, or images rotated (EXIF orientation)?"
+        )
+    if (width, height) != (view.width, view.height):
+        image = cv2.resize(image, (view.width, view.height), interpolation=cv2.INTER_AREA)
+    if view.distortion:
+        map_x, map_y = undistortion_maps(view)
+        image = cv2.remap(
+            image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+
+def undistortion_maps(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """(H,W) float32 maps: the distorted image position (OpenCV convention, centres at integers) that each
+    pixel of the undistorted working-resolution image samples."""
+    K = np.asarray(view.K, dtype=np.float64)
+    return _maps(tuple(K.ravel().tolist()), tuple(view.distortion), view.width, view.height)
+
+
+@functools.lru_cache(maxsize=8)
+def _maps(
+    K: tuple[float, ...], distortion: tuple[float, ...], width: int, height: int
+) -> tuple[np.ndarray, ...]:
+    matrix = np.asarray(K).reshape(3, 3) - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+    map_x, map_y = cv2.initUndistortRectifyMap(
+        matrix, np.asarray(distortion), None, matrix, (width, height), cv2.CV_32FC1
+    )
+    map_x.setflags(write=False)
+    map_y.setflags(write=False)
+    return map_x, map_y
