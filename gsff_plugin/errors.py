@@ -39,3 +39,7 @@ class OutputExistsError(GSFFError, FileExistsError):
 
 class InvalidViewError(GSFFError, ValueError):
     """A view's intrinsics, pose or size cannot be rasterized (non-finite, skewed, not a rotation, size <= 0)."""
+
+
+class ExtractorError(GSFFError, ValueError):
+    """An unknown feature extractor name, or an extractor whose weights are missing from the installation."""
