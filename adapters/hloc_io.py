@@ -1,0 +1,137 @@
+"""hloc text files: query lists with intrinsics and pose results.
+
+Query list: one line per image ``name MODEL width height params...`` (COLMAP camera model and parameters;
+``#`` comments and blank lines ignored). Results: one line per query ``name qw qx qy qz tx ty tz``, the
+world-to-camera pose (``p_cam = R p_world + t``, quaternion w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import torch
+
+from gsff_plugin import logger
+from gsff_plugin.errors import InputFileError, UnsupportedCameraError
+from gsff_plugin.gaussians import matrix_to_quaternion, quaternion_to_matrix
+
+from .atomic import atomic_write_text
+
+CAMERA_MODELS = tuple(name for name in pycolmap.CameraModelId.__members__ if name != "INVALID")
+
+
+@functools.cache
+def num_camera_params(model: str) -> int:
+    """Number of parameters of a COLMAP camera model."""
+    return len(pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1).params)
+
+
+def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as error:
+        raise InputFileError(f"{path}: cannot read ({error})") from error
+    lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), start=1)]
+    return [(number, fields) for number, fields in lines if fields and not fields[0].startswith("#")]
+
+
+def read_query_list(path: str | Path) -> list[tuple[str, pycolmap.Camera]]:
+    """``(name, camera)`` per line of a query list with intrinsics, in file order."""
+    path = Path(path)
+    queries = []
+    for number, fields in _data_lines(path):
+        where = f"{path}:{number}"
+        if len(fields) < 4:
+            raise InputFileError(
+                f"{where}: expected 'name MODEL width height params...', got {' '.join(fields)!r}"
+            )
+        name, model = fields[0], fields[1]
+        if model not in CAMERA_MODELS:
+            raise UnsupportedCameraError(
+                f"{where}: unknown camera model {model!r} in line {' '.join(fields)!r}; expected a COLMAP "
+                f"model ({', '.join(CAMERA_MODELS)})"
+            )
+        expected = num_camera_params(model)
+        try:
+            width, height = int(fields[2]), int(fields[3])
+            params = [float(value) for value in fields[4:]]
+        except ValueError as error:
+            raise InputFileError(f"{where}: bad number in {' '.join(fields)!r} ({error})") from error
+        if len(params) != expected:
+            raise InputFileError(
+                f"{where}: camera model {model} takes {expected} parameters, got {len(params)}"
+            )
+        if width <= 0 or height <= 0 or not all(map(math.isfinite, params)):
+            raise InputFileError(f"{where}: image size must be positive and parameters finite")
+        queries.append((name, pycolmap.Camera(model=model, width=width, height=height, params=params)))
+    return queries
+
+
+def write_query_list(path: str | Path, queries: list[tuple[str, pycolmap.Camera]]) -> None:
+    """Write ``(name, camera)`` pairs as a query list (full float precision), atomically."""
+    lines = [
+        " ".join(
+            [name, camera.model_name, str(camera.width), str(camera.height)]
+            + [repr(float(p)) for p in camera.params]
+        )
+        for name, camera in queries
+    ]
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+def write_results(path: str | Path, poses: dict[str, np.ndarray]) -> None:
+    """Write world-to-camera 4x4 poses as ``name qw qx qy qz tx ty tz`` lines (sorted by name), atomically."""
+    names = sorted(poses)
+    if not names:
+        atomic_write_text(path, "")
+        return
+    matrices = np.stack([np.asarray(poses[name], dtype=np.float64) for name in names])
+    quats = matrix_to_quaternion(torch.from_numpy(matrices[:, :3, :3])).numpy()
+    rows = np.concatenate([quats, matrices[:, :3, 3]], axis=1)
+    lines = [" ".join([name] + [repr(float(v)) for v in row]) for name, row in zip(names, rows, strict=True)]
+    atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+def read_results(path: str | Path) -> dict[str, np.ndarray]:
+    """World-to-camera 4x4 float64 poses by name. Non-unit quaternions are normalised (with one warning)."""
+    path = Path(path)
+    names, rows, seen = [], [], set()
+    for number, fields in _data_lines(path):
+        where = f"{path}:{number}"
+        if len(fields) != 8:
+            raise InputFileError(f"{where}: expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}")
+        try:
+            values = [float(value) for value in fields[1:]]
+        except ValueError as error:
+            raise InputFileError(f"{where}: bad number ({error})") from error
+        if not all(map(math.isfinite, values)):
+            raise InputFileError(f"{where}: non-finite value (NaN or inf) in {' '.join(fields)!r}")
+        if fields[0] in seen:
+            raise InputFileError(f"{where}: image {fields[0]!r} appears twice")
+        seen.add(fields[0])
+        names.append(fields[0])
+        rows.append(values)
+    if not rows:
+        return {}
+    rows = np.asarray(rows, dtype=np.float64)
+    norms = np.linalg.norm(rows[:, :4], axis=1)
+    if (norms == 0).any():
+        raise InputFileError(f"{path}: zero quaternion for image {names[int(np.argmax(norms == 0))]!r}")
+    off = np.abs(norms - 1) > 1e-3
+    if off.any():
+        logger.warning(
+            "%s: %d quaternions are not unit (e.g. %r, norm %.4g); normalised",
+            path,
+            int(off.sum()),
+            names[int(np.argmax(off))],
+            norms[int(np.argmax(off))],
+        )
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :3] = quaternion_to_matrix(torch.from_numpy(rows[:, :4])).numpy()
+    poses[:, :3, 3] = rows[:, 4:]
+    return dict(zip(names, poses, strict=True))
