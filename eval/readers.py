@@ -4,15 +4,17 @@ Every pose is a float64 (4,4) world-to-camera matrix (``p_cam = R p_world + t``)
 w, x, y, z. Names are kept exactly as written (``seq-01/frame-000000.color.png``, ``seq2/frame00001.png``).
 
 Formats:
-- hloc results: ``name qw qx qy qz tx ty tz`` per line (``#`` comments and blank lines allowed).
+- hloc results: ``name qw qx qy qz tx ty tz`` per line (``#`` comments and blank lines allowed), read by
+  ``gsff_plugin.adapters.hloc_io``.
 - 7Scenes pseudo ground truth (Brachmann et al. 2021): ``name qw qx qy qz tx ty tz f``, f the focal length in
   pixels at 640x480 (principal point at the image centre).
 - Cambridge Landmarks ``dataset_{train,test}.txt``: 3 header lines, then ``name X Y Z W P Q R`` with
   (X, Y, Z) the camera centre and (W, P, Q, R) the world-to-camera rotation, so ``t = -R C``.
 - a COLMAP model folder (``images.bin`` or ``images.txt``): the registered images by name.
 
-Bad lines raise :class:`InputFileError` naming the file and line; a quaternion whose norm is off 1 by more
-than ``QUATERNION_NORM_TOLERANCE`` is normalised with a warning (files with 6 decimals are off by ~1e-6).
+Bad lines raise :class:`InputFileError` naming the file and line; in ground-truth files a quaternion whose
+norm is off 1 by more than ``QUATERNION_NORM_TOLERANCE`` is normalised with a warning (files with 6 decimals
+are off by ~1e-6).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from gsff_plugin.adapters import hloc_io
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError
@@ -126,20 +129,25 @@ def _poses(rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
     return poses
 
 
-def _read_quaternion_poses(path: Path, layout: str) -> dict[str, np.ndarray]:
-    """``{name: (4,4)}`` from lines that start ``name qw qx qy qz tx ty tz`` (world-to-camera)."""
-    names, values, lines = _parse_table(path, layout)
-    return dict(zip(names, _poses(_rotations(values[:, :4], path, lines), values[:, 4:7]), strict=True))
-
-
 def read_results(path: str | Path) -> dict[str, np.ndarray]:
-    """An hloc results file (``name qw qx qy qz tx ty tz``, world-to-camera) as ``{name: (4,4)}``."""
-    return _read_quaternion_poses(Path(path), RESULTS_LAYOUT)
+    """An hloc results file (``name qw qx qy qz tx ty tz``, world-to-camera) as ``{name: (4,4)}``.
+
+    Parsed by ``adapters.hloc_io.read_results`` (line-numbered errors, non-unit quaternions normalised with a
+    warning); a file without any pose line is an error here, since there is nothing to score.
+    """
+    poses = hloc_io.read_results(path)
+    if not poses:
+        raise InputFileError(
+            f"{path}: the results file holds no pose lines ('{RESULTS_LAYOUT}'); empty or the wrong file?"
+        )
+    return poses
 
 
 def read_pgt(path: str | Path) -> dict[str, np.ndarray]:
     """A 7Scenes pseudo-GT file (``name qw qx qy qz tx ty tz f``) as ``{name: (4,4) cam_from_world}``."""
-    return _read_quaternion_poses(Path(path), PGT_LAYOUT)
+    path = Path(path)
+    names, values, lines = _parse_table(path, PGT_LAYOUT)
+    return dict(zip(names, _poses(_rotations(values[:, :4], path, lines), values[:, 4:7]), strict=True))
 
 
 def read_pgt_focals(path: str | Path) -> dict[str, float]:

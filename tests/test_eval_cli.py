@@ -76,7 +76,7 @@ def test_one_scene_json_unmatched_names_and_extra_thresholds(tmp_path, caplog, m
         "1 estimated name(s) match no ground-truth query" in stderr
         and "seq-09/frame-000000.color.png" in stderr
     )
-    assert "not unit" in stderr and "line 3" in stderr
+    assert "not unit" in stderr and "seq-01/frame-000002.color.png" in stderr
     report = json.loads((tmp_path / "eval.json").read_text())
     assert report["num_queries"] == 4 and report["num_localized"] == 3 and report["num_unmatched"] == 1
     assert report["median_t_cm"] == pytest.approx(4.0)  # median of 0, 8, 0, inf cm

@@ -57,12 +57,8 @@ def test_results_round_trip_to_world_to_camera_matrices(tmp_path):
     ("line", "message"),
     [
         ("b.png 1 0 0 0 1 2", "expected 8 fields"),
-        ("b.png 1 0 0 0 1 2 3 0.5 0.2", "found 10"),
+        ("b.png 1 0 0 0 1 2 3 0.5 0.2", "expected 8 fields"),
         ("b.png 1 0 0 0 nan 2 3", "non-finite"),
-        ("b.png 1 0 0 0 inf 2 3", "non-finite"),
-        ("b.png 1 0 0 0 one 2 3", "must be numbers"),
-        ("b.png 0 0 0 0 1 2 3", "zero quaternion"),
-        ("a.png 1 0 0 0 4 5 6", "already has a pose on line 1"),
     ],
 )
 def test_bad_results_lines_name_file_and_line(tmp_path, line, message):
@@ -80,16 +76,7 @@ def test_empty_results_file_is_a_clear_error(tmp_path, text):
         readers.read_results(path)
 
 
-def test_missing_and_binary_files_are_clear_errors(tmp_path):
-    with pytest.raises(InputFileError, match="no such file"):
-        readers.read_results(tmp_path / "absent.txt")
-    binary = tmp_path / "results.bin"
-    binary.write_bytes(bytes(range(256)))
-    with pytest.raises(InputFileError, match="not a text file"):
-        readers.read_results(binary)
-
-
-def test_non_unit_quaternion_is_normalised_with_a_warning(tmp_path, gsff_log):
+def test_non_unit_result_quaternion_is_normalised_with_a_warning(tmp_path, gsff_log):
     R, t = random_poses(1, seed=3)[0]
     q = wxyz(R)
     lines = [
@@ -100,15 +87,61 @@ def test_non_unit_quaternion_is_normalised_with_a_warning(tmp_path, gsff_log):
     np.testing.assert_allclose(read["b.png"][:3, :3], R, atol=1e-12)
     np.testing.assert_allclose(read["b.png"][:3, 3], t, atol=1e-12)
     warnings = [record.getMessage() for record in gsff_log.records if record.levelname == "WARNING"]
+    assert len(warnings) == 1 and "not unit" in warnings[0]
+
+
+# Ground-truth files: eval's own parser (one name and K numbers per line).
+
+
+def pgt_line(name: str, R: np.ndarray, t: np.ndarray, scale: float = 1.0, digits: int = 17) -> str:
+    return f"{name} " + " ".join(f"{v:.{digits}g}" for v in (*(scale * wxyz(R)), *t, 525.0))
+
+
+@pytest.mark.parametrize(
+    ("line", "message"),
+    [
+        ("b.png 1 0 0 0 1 2 3", "expected 9 fields 'name qw qx qy qz tx ty tz f', found 8"),
+        ("b.png 1 0 0 0 1 2 3 525 0.2", "found 10"),
+        ("b.png 1 0 0 0 nan 2 3 525", "non-finite"),
+        ("b.png 1 0 0 0 inf 2 3 525", "non-finite"),
+        ("b.png 1 0 0 0 one 2 3 525", "must be numbers"),
+        ("b.png 0 0 0 0 1 2 3 525", "zero quaternion"),
+        ("a.png 1 0 0 0 4 5 6 525", "already has a pose on line 1"),
+    ],
+)
+def test_bad_ground_truth_lines_name_file_and_line(tmp_path, line, message):
+    path = write_lines(tmp_path / "scene_test.txt", ["a.png 1 0 0 0 1 2 3 525", "", line])
+    with pytest.raises(InputFileError, match=message) as error:
+        readers.read_pgt(path)
+    assert f"{path}:3" in str(error.value)
+
+
+def test_missing_empty_and_binary_ground_truth_files_are_clear_errors(tmp_path):
+    with pytest.raises(InputFileError, match="no such file"):
+        readers.read_pgt(tmp_path / "absent.txt")
+    with pytest.raises(InputFileError, match="holds no pose lines"):
+        readers.read_pgt(write_lines(tmp_path / "empty.txt", ["# nothing"]))
+    binary = tmp_path / "scene_test.txt"
+    binary.write_bytes(bytes(range(256)))
+    with pytest.raises(InputFileError, match="not a text file"):
+        readers.read_pgt(binary)
+    with pytest.raises(InputFileError, match="not a text file"):
+        readers.detect_gt_format(binary)
+
+
+def test_non_unit_ground_truth_quaternion_is_normalised_with_a_warning(tmp_path, gsff_log):
+    (R0, t0), (R1, t1) = random_poses(2, seed=3)
+    lines = [pgt_line("a.png", R0, t0), pgt_line("b.png", R1, t1, scale=2.5)]
+    read = readers.read_pgt(write_lines(tmp_path / "scene_test.txt", lines))
+    np.testing.assert_allclose(read["b.png"][:3, :3], R1, atol=1e-12)
+    np.testing.assert_allclose(read["b.png"][:3, 3], t1, atol=1e-12)
+    warnings = [record.getMessage() for record in gsff_log.records if record.levelname == "WARNING"]
     assert len(warnings) == 1 and "1 quaternion(s) are not unit" in warnings[0] and "line 2" in warnings[0]
 
 
-def test_quaternions_rounded_to_six_decimals_do_not_warn(tmp_path, gsff_log):
-    lines = [
-        f"x{i}.png " + " ".join(f"{v:.6f}" for v in (*wxyz(R), *t))
-        for i, (R, t) in enumerate(random_poses(20))
-    ]
-    readers.read_results(write_lines(tmp_path / "results.txt", lines))
+def test_quaternions_rounded_to_six_digits_do_not_warn(tmp_path, gsff_log):
+    lines = [pgt_line(f"x{i}.png", R, t, digits=6) for i, (R, t) in enumerate(random_poses(20))]
+    readers.read_pgt(write_lines(tmp_path / "scene_test.txt", lines))
     assert not [record for record in gsff_log.records if record.levelname == "WARNING"]
 
 
