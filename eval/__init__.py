@@ -1,0 +1,8 @@
+"""Scoring against ground truth (``gsff_plugin.eval``), the way hloc's Cambridge / 7Scenes pipelines score.
+
+- ``readers``: results files and ground truth (COLMAP model, 7Scenes pGT, Cambridge ``dataset_*.txt``), all as
+  ``{image name: (4,4) cam_from_world}``; ``read_gt(path, "auto")`` recognises the kind.
+- ``metrics``: per-query errors (``compute_errors``), medians and recall (``summarize``), scene averages.
+- ``report``: JSON, per-query CSV and markdown tables in the paper's format.
+- ``plots``: trajectory from above coloured by error, cumulative error curves (PNG).
+"""
