@@ -86,19 +86,31 @@ def gaussians_from_ply(ply: plyfile.PlyData, path: str | Path) -> Gaussians:
             f"{VALID_SH_SIZES} (SH degree 0-3)"
         )
 
-    def stack(columns: list[str]) -> torch.Tensor:
-        return torch.from_numpy(np.stack([np.asarray(vertex[c], dtype=np.float32) for c in columns], axis=1))
-
     n = len(vertex)
-    dc = stack(["f_dc_0", "f_dc_1", "f_dc_2"])[:, None, :]
-    rest = stack(rest_names).reshape(n, 3, num_coeffs - 1).transpose(1, 2) if num_rest else dc[:, :0]
+    base = {name: i for i, name in enumerate(_BASE_FIELDS)}
+    table = torch.from_numpy(_float32_columns(vertex, _BASE_FIELDS + rest_names))
+
+    def columns(*names: str) -> torch.Tensor:
+        return table[:, [base[name] for name in names]].contiguous()
+
+    dc = columns("f_dc_0", "f_dc_1", "f_dc_2")[:, None, :]
+    rest = table[:, len(_BASE_FIELDS) :].reshape(n, 3, num_coeffs - 1).transpose(1, 2)
     return Gaussians(
-        means=stack(["x", "y", "z"]),
-        quats=stack(["rot_0", "rot_1", "rot_2", "rot_3"]),
-        log_scales=stack(["scale_0", "scale_1", "scale_2"]),
-        opacity_logits=stack(["opacity"])[:, 0].contiguous(),
+        means=columns("x", "y", "z"),
+        quats=columns("rot_0", "rot_1", "rot_2", "rot_3"),
+        log_scales=columns("scale_0", "scale_1", "scale_2"),
+        opacity_logits=columns("opacity")[:, 0].contiguous(),
         sh=torch.cat([dc, rest], dim=1).contiguous(),
     )
+
+
+def _float32_columns(vertex: np.ndarray, names: list[str]) -> np.ndarray:
+    """(N, len(names)) float32 columns of a structured vertex array (one gather when all are float32)."""
+    dtype = vertex.dtype
+    if all(dtype[name] == np.dtype("<f4") for name in dtype.names) and dtype.itemsize == 4 * len(dtype.names):
+        table = np.asarray(vertex).view("<f4").reshape(len(vertex), len(dtype.names))
+        return table[:, [dtype.names.index(name) for name in names]]
+    return np.stack([np.asarray(vertex[name], dtype=np.float32) for name in names], axis=1)
 
 
 def write_ply(path: str | Path, gaussians: Gaussians) -> None:

@@ -92,6 +92,18 @@ def test_every_sh_degree_round_trips_and_extra_fields_are_ignored(tmp_path, sh_s
     assert_bitwise_equal(gaussians, load_gaussians(tmp_path / "extra.ply"))
 
 
+def test_big_endian_and_double_ply(tmp_path):
+    gaussians = random_gaussians(11, 4)
+    write_ply(tmp_path / "g.ply", gaussians)
+    vertex = plyfile.PlyData.read(str(tmp_path / "g.ply"))["vertex"].data
+    element = plyfile.PlyElement.describe(vertex, "vertex")
+    plyfile.PlyData([element], byte_order=">").write(str(tmp_path / "be.ply"))
+    assert_bitwise_equal(gaussians, load_gaussians(tmp_path / "be.ply"))
+    doubles = vertex.astype([(name, "<f8") for name in vertex.dtype.names])
+    plyfile.PlyData([plyfile.PlyElement.describe(doubles, "vertex")]).write(str(tmp_path / "f8.ply"))
+    assert_bitwise_equal(gaussians, load_gaussians(tmp_path / "f8.ply"))
+
+
 def test_write_ply_failure_leaves_the_old_file(tmp_path, monkeypatch):
     target = tmp_path / "g.ply"
     write_ply(target, random_gaussians(5, 1))
