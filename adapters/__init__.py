@@ -5,7 +5,7 @@ from .colmap import load_views, read_reconstruction, views_from_reconstruction, 
 from .gaussians_io import load_gaussians
 from .gsplat import read_gsplat
 from .hloc_io import read_query_list, read_results, write_query_list, write_results
-from .images import load_image, read_rgb
+from .images import load_image, read_image, read_rgb
 from .nerfstudio import read_nerfstudio, similarity_transform
 from .ply import read_ply, write_ply
 from .points_init import gaussians_from_points3d
@@ -18,6 +18,7 @@ __all__ = [
     "load_image",
     "load_views",
     "read_gsplat",
+    "read_image",
     "read_nerfstudio",
     "read_ply",
     "read_query_list",

@@ -28,6 +28,16 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H,W,3) uint8 RGB -> (3,H,W) float32 in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+
+def read_image(path: str | Path) -> torch.Tensor:
+    """(3,H,W) float32 RGB in [0, 1] of an image file as stored (no resize): a query image."""
+    return to_tensor(read_rgb(path))
+
+
 def load_image(view: View) -> torch.Tensor:
     """(3, view.height, view.width) float32 RGB in [0, 1] matching ``view.K`` (see the module docstring)."""
     image = read_rgb(view.image_path)
@@ -45,7 +55,7 @@ def load_image(view: View) -> torch.Tensor:
         image = cv2.remap(
             image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    return to_tensor(image)
 
 
 def undistortion_maps(view: View) -> tuple[np.ndarray, np.ndarray]:
