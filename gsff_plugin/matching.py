@@ -6,9 +6,10 @@ float32 brute force, but no ``Q x M`` similarity matrix is ever held: the map is
 ``max_elements // Q`` rows, in two passes:
 
 1. every chunk's per-query maximum, from a fast product (bfloat16 on CPUs with AMX, else float32);
-2. the float32 argmax, recomputed only in the chunks whose maximum can still be the best one, given a bound
-   on the error of pass 1 (for bfloat16: 3 * 2^-8 * |q| * max|m|). For a query with a clear best match that
-   is one chunk; for ambiguous ones a few.
+2. in the chunks whose maximum can still be the best one, given a bound on the error of pass 1 (for
+   bfloat16: 3 * 2^-8 * |q| * max|m|), the rows that can be: the product again for those queries only, then
+   float32 dot products of the few candidate pairs. For a query with a clear best match that is one chunk
+   and one row; for ambiguous ones a few.
 
 Scores of the returned pairs are float32 dot products of the pairs themselves. With TF32 or reduced float32
 matmul precision enabled in torch, the float32 products inherit that precision.
@@ -92,16 +93,14 @@ def _float32_error(device: torch.device) -> float:
 
 
 def _chunk_maxima(
-    query: torch.Tensor, prepared: MapDescriptors, chunk: int
+    query: torch.Tensor, map_rows: torch.Tensor, chunk: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pass 1: per chunk and query an upper bound and a lower bound of the best pass-1 score, ``(C, Q)`` each.
+    """Pass 1: per chunk and query, an upper and a lower bound of the chunk's best score, ``(C, Q)`` each.
 
     In bfloat16 the maximum is taken over the raw 16-bit patterns (a fast integer reduction): exact for the
     non-negative scores; a chunk whose scores are all negative gets upper bound 0 and lower bound -inf.
     """
-    low = prepared.low is not None
-    map_rows = prepared.low if low else prepared.descriptors
-    query_rows = query.to(map_rows.dtype)
+    low = map_rows.dtype == torch.bfloat16
     num_map = len(map_rows)
     num_chunks = -(-num_map // chunk)
     block = torch.empty(min(chunk, num_map), len(query), dtype=map_rows.dtype, device=query.device)
@@ -111,7 +110,7 @@ def _chunk_maxima(
     for index in range(num_chunks):
         start = index * chunk
         out = block[: min(chunk, num_map - start)]
-        torch.matmul(map_rows[start : start + chunk], query_rows.T, out=out)
+        torch.matmul(map_rows[start : start + chunk], query.T, out=out)
         if low:
             torch.amax(out.view(torch.int16), dim=0, out=maxima[index])
         else:
@@ -128,21 +127,23 @@ def _chunk_maxima(
 def _nearest(
     query: torch.Tensor, prepared: MapDescriptors, threshold: float, chunk: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Exact float32 nearest map row of every query row that can score > threshold: (query, map, score)."""
-    map_rows = prepared.descriptors
-    upper, lower = _chunk_maxima(query, prepared, chunk)
+    """Exact float32 nearest map row of every query row that scores > threshold: (query, map, score).
+
+    If ``e`` bounds the screening error of one score and ``b`` is the best screening score of a query, its
+    float32 best scores >= b - e, so its screening score is >= b - 2e (and > threshold - e to count): only rows
+    above that floor are candidates, and only chunks whose maximum reaches it are searched again.
+    """
+    screen_map = prepared.low if prepared.low is not None else prepared.descriptors
+    screen_query = query.to(screen_map.dtype)
+    upper, lower = _chunk_maxima(screen_query, screen_map, chunk)
     unit = 3 * _BF16_UNIT_ROUNDOFF if prepared.low is not None else _float32_error(query.device)
     error = unit * prepared.max_norm * torch.linalg.vector_norm(query, dim=1)
-    best_lower = lower.amax(dim=0)
-    needed = (upper + error >= best_lower - error) & (upper + error > threshold)
-    chunk_ids, query_ids = needed.nonzero(as_tuple=True)
-    if len(chunk_ids) == 0:
-        empty = torch.empty(0, dtype=torch.int64, device=query.device)
-        return empty, empty, torch.empty(0, dtype=torch.float32, device=query.device)
-    # Pass 2: float32 argmax per (chunk, query) pair that may hold the best match. needed.nonzero() lists the
-    # pairs chunk by chunk, so each chunk's queries are one contiguous run.
+    floor = torch.maximum(lower.amax(dim=0) - 2 * error, threshold - error)
+    chunk_ids, query_ids = (upper >= floor).nonzero(as_tuple=True)
+    # Pass 2: the rows above the floor in the chunks that reach it. nonzero() lists the (chunk, query) pairs
+    # chunk by chunk, so each chunk's queries are one contiguous run.
     counts = torch.bincount(chunk_ids, minlength=len(upper)).tolist()
-    candidate_queries, candidate_rows = [], []
+    candidate_queries, candidate_rows = [query_ids[:0]], [query_ids[:0]]
     offset = 0
     for index, count in enumerate(counts):
         if count == 0:
@@ -150,13 +151,14 @@ def _nearest(
         queries = query_ids[offset : offset + count]
         offset += count
         start = index * chunk
-        scores = map_rows[start : start + chunk] @ query[queries].T
-        candidate_queries.append(queries)
-        candidate_rows.append(scores.argmax(dim=0) + start)
+        block = screen_map[start : start + chunk] @ screen_query[queries].T
+        rows, columns = (block >= floor[queries]).nonzero(as_tuple=True)
+        candidate_queries.append(queries[columns])
+        candidate_rows.append(rows + start)
     queries = torch.cat(candidate_queries)
     rows = torch.cat(candidate_rows)
-    # One float32 dot product per candidate pair decides between chunks (ties: smallest map index).
-    scores = (query[queries] * map_rows[rows]).sum(dim=1)
+    # One float32 dot product per candidate pair decides (ties: smallest map index).
+    scores = (query[queries] * prepared.descriptors[rows]).sum(dim=1)
     order = torch.argsort(rows, stable=True)
     order = order[torch.argsort(scores[order], descending=True, stable=True)]
     order = order[torch.argsort(queries[order], stable=True)]
