@@ -1,0 +1,73 @@
+"""Feature registration (paper Sec. "Feature registration"): one descriptor per selected Gaussian.
+
+z_n = sum over (i, j*) in P_n of softmax(W_n)_i * f_ij*, with f_ij* the L2-normalised feature of view i at
+the argmax pixel j* (sampled at its centre (x + 0.5, y + 0.5), COLMAP convention), softmax over the raw
+weights of W_n (temperature 1), and z_n stored L2-normalised. Every view's image is loaded and described
+once, at all the pixels the selected Gaussians need in it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .aggregation import WeightSets
+from .errors import InputFileError
+from .progress import progress
+from .views import View
+
+DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
+LoadImageFn = Callable[[View], torch.Tensor]
+"""View -> its image (3, height, width) at the working resolution."""
+
+
+def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:
+    """(E,) float32: each entry's weight softmax-normalised within its Gaussian's W_n."""
+    rows = weight_sets.rows()
+    weights = weight_sets.weights.float()
+    row_max = torch.full((len(weight_sets),), -torch.inf, device=weights.device)
+    row_max.scatter_reduce_(0, rows, weights, reduce="amax")
+    exp = torch.exp(weights - row_max[rows])
+    return exp / torch.zeros_like(row_max).index_add_(0, rows, exp)[rows]
+
+
+def register_descriptors(
+    weight_sets: WeightSets, describe_fn: DescribeFn, load_image_fn: LoadImageFn, views: Sequence[View]
+) -> torch.Tensor:
+    """(M, D) float32 L2-normalised descriptors of the M Gaussians of ``weight_sets``.
+
+    ``views``: the list whose positions the weight sets' view ids are; views that no entry uses are not
+    loaded. The result is on the weight sets' device.
+    """
+    if weight_sets.num_entries == 0:
+        raise ValueError("register_descriptors: the weight sets have no entries; nothing to describe")
+    device = weight_sets.device
+    rows = weight_sets.rows()
+    coefficients = softmax_weights(weight_sets)
+    view_ids = weight_sets.view_ids.long()
+    if int(view_ids.max()) >= len(views):
+        raise ValueError(f"register_descriptors: view id {int(view_ids.max())} but only {len(views)} views given")
+    by_view = torch.argsort(view_ids, stable=True)
+    ends = torch.cumsum(torch.bincount(view_ids, minlength=len(views)), 0).tolist()
+    used = [v for v in range(len(views)) if ends[v] > (ends[v - 1] if v else 0)]
+
+    descriptors: torch.Tensor | None = None
+    for v in progress(used, desc="feature registration", total=len(used), unit="view"):
+        view = views[v]
+        entries = by_view[(ends[v - 1] if v else 0) : ends[v]]
+        image = load_image_fn(view)
+        if tuple(image.shape) != (3, view.height, view.width):
+            raise InputFileError(
+                f"{view.image_path}: image of shape {tuple(image.shape)}, expected (3, {view.height}, {view.width}) "
+                "at the working resolution of the map; load it resized to the view's width and height"
+            )
+        pixels = weight_sets.pixels[entries].long()
+        points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5
+        features = F.normalize(describe_fn(image, points).to(device, torch.float32), dim=1)
+        if descriptors is None:
+            descriptors = torch.zeros(len(weight_sets), features.shape[1], device=device)
+        descriptors.index_add_(0, rows[entries], coefficients[entries, None] * features)
+    return F.normalize(descriptors, dim=1)
