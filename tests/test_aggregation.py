@@ -1,9 +1,14 @@
+import math
+from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.aggregation import WeightSets, aggregate_hits, parent_scores
+from gsff_plugin.aggregation import WeightSets, aggregate_hits, aggregate_weights, parent_scores
+from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.views import View
 
 
 def hits(ids, weights, pixels):
@@ -121,3 +126,33 @@ def test_large_image_keeps_int64_pixels():
 def test_bad_hits_are_errors(views, message):
     with pytest.raises(ValueError, match=message):
         aggregate_hits(3, views)
+
+
+def test_aggregate_weights_two_gaussians_occluding_each_other():
+    """Rasterizer + aggregation on a 16x16 view: A (front, wide) half-hides B (behind, narrow) on the axis.
+
+    Both project onto the centre of pixel (8, 8). A is in front, so its weight there is its opacity 0.6;
+    B's is 0.5 * (1 - 0.6) = 0.2, its largest (A is nearly flat around it, B falls off fast). A second view
+    looks away and sees neither.
+    """
+    gaussians = Gaussians(
+        means=torch.tensor([[0.0, 0.0, 2.0], [0.0, 0.0, 4.0]]),
+        quats=torch.tensor([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]),
+        log_scales=torch.log(torch.tensor([[0.8, 0.8, 0.8], [1e-3, 1e-3, 1e-3]])),
+        opacity_logits=torch.tensor([math.log(0.6 / 0.4), 0.0]),
+        sh=torch.zeros(2, 1, 3),
+    )
+    K = np.array([[10.0, 0.0, 8.5], [0.0, 10.0, 8.5], [0.0, 0.0, 1.0]])
+    away = np.diag([-1.0, 1.0, -1.0, 1.0])  # turned 180 degrees about y: both Gaussians behind the camera
+    views = [View("front", Path("front.png"), K, np.eye(4), 16, 16), View("away", Path("away.png"), K, away, 16, 16)]
+
+    sets = aggregate_weights(gaussians, views, tau=0.1, backend="torch")
+    assert sets.offsets.tolist() == [0, 1, 2]
+    assert sets.view_ids.tolist() == [0, 0]
+    assert sets.pixels.tolist() == [8 * 16 + 8, 8 * 16 + 8]
+    torch.testing.assert_close(sets.weights, torch.tensor([0.6, 0.2]), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(sets.psi, torch.tensor([0.6, 0.2]), rtol=1e-5, atol=1e-6)
+
+    # With tau above B's weight only A is left.
+    sets = aggregate_weights(gaussians, views, tau=0.25, backend="torch")
+    assert sets.counts.tolist() == [1, 0] and float(sets.psi[1]) == 0.0
