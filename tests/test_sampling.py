@@ -195,3 +195,33 @@ def test_presets_and_round_trip():
 def test_invalid_settings(overrides):
     with pytest.raises(InvalidConfigError):
         BuildConfig.preset("split", **overrides)
+
+
+# ---- the real pipeline (rasterizer included) on a small synthetic room ----
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("method", "anchors"), [("plug", 1500), ("split", 3000)])
+def test_pipeline_on_synthetic_room_prefers_surface_gaussians(method, anchors):
+    from gsff_plugin.synthetic.artefacts import KINDS
+    from gsff_plugin.synthetic.scene import make_scene
+
+    scene = make_scene("tiny", render=False)
+    gaussians, views = scene.gaussians, scene.train_views
+    selection = select_map_gaussians(gaussians, views, BuildConfig.preset(method, anchors=anchors))
+    counts = selection.counts
+    assert counts["input"] == len(gaussians) and counts["after_prefilter"] < counts["input"]
+    assert counts["children"] == (3 * counts["after_prefilter"] if method == "split" else 0)
+    assert counts["selected"] == len(selection.gaussians) == len(selection.weight_sets)
+    assert bool((selection.weight_sets.counts > 0).all())
+    surface = scene.labels == KINDS.index("surface")
+    kept_surface = surface[selection.input_ids].float().mean()
+    # Training artefacts (blobs, needles, duplicates, floaters, haze) are 7 % of the input and rare in the map.
+    assert float(1 - kept_surface) < 0.25 * float(1 - surface.float().mean())
+    if method == "split":
+        parents, per_parent = torch.unique(selection.parent_ids, return_counts=True)
+        assert len(parents) <= anchors and int(per_parent.max()) <= 3
+        assert counts["selected"] > 1.5 * len(parents)  # most chosen parents keep several children
+    else:
+        assert counts["valid"] == counts["after_prefilter"]  # removing Gaussians only raises the others' weights
+        assert counts["selected"] == len(torch.unique(selection.input_ids))
