@@ -21,8 +21,11 @@ from dataclasses import dataclass
 
 import torch
 
-DEFAULT_MAX_ELEMENTS = 1 << 23
-"""Largest similarity block (query rows x map rows) held at once: 16 MB in bfloat16, 32 MB in float32."""
+CPU_MAX_ELEMENTS = 1 << 22
+"""Largest similarity block (query rows x map rows) held at once on a CPU: 8 MB in bfloat16, 16 MB in float32
+(2048 map rows for 2048 keypoints, which measured fastest here: the block stays in cache)."""
+CUDA_MAX_ELEMENTS = 1 << 26
+"""On a GPU: 256 MB in float32 (fewer, larger chunks)."""
 
 _BF16_UNIT_ROUNDOFF = 2.0**-8
 _FP32_UNIT_ROUNDOFF = 2.0**-24
@@ -140,6 +143,16 @@ def _nearest(
     error = unit * prepared.max_norm * torch.linalg.vector_norm(query, dim=1)
     floor = torch.maximum(lower.amax(dim=0) - 2 * error, threshold - error)
     chunk_ids, query_ids = (upper >= floor).nonzero(as_tuple=True)
+    # The floor in the screening dtype, rounded down (bfloat16: lowered by 2^-7 relative, then rounded).
+    # Against a non-negative bfloat16 floor, comparing the 16-bit patterns as integers is exact and faster.
+    bit_compare = False
+    if prepared.low is not None:
+        floor_low = (floor - floor.abs() * 2 * _BF16_UNIT_ROUNDOFF).to(torch.bfloat16)
+        bit_compare = bool((floor_low >= 0).all())
+        if bit_compare:
+            floor_low = floor_low.view(torch.int16)
+    else:
+        floor_low = floor
     # Pass 2: the rows above the floor in the chunks that reach it. nonzero() lists the (chunk, query) pairs
     # chunk by chunk, so each chunk's queries are one contiguous run.
     counts = torch.bincount(chunk_ids, minlength=len(upper)).tolist()
@@ -152,7 +165,9 @@ def _nearest(
         offset += count
         start = index * chunk
         block = screen_map[start : start + chunk] @ screen_query[queries].T
-        rows, columns = (block >= floor[queries]).nonzero(as_tuple=True)
+        if bit_compare:
+            block = block.view(torch.int16)
+        rows, columns = (block >= floor_low[queries]).nonzero(as_tuple=True)
         candidate_queries.append(queries[columns])
         candidate_rows.append(rows + start)
     queries = torch.cat(candidate_queries)
@@ -183,14 +198,15 @@ def match_descriptors(
     threshold: float = 0.0,
     mutual: bool = False,
     chunk: int | None = None,
-    max_elements: int = DEFAULT_MAX_ELEMENTS,
+    max_elements: int | None = None,
     prefilter: str = "auto",
 ) -> Matches:
     """Match ``query (Q, D)`` descriptors to their nearest ``map_descriptors (M, D)`` by cosine.
 
     A query row is kept when its best score is > ``threshold``; with ``mutual`` only when it is also the
     nearest query row of that map row (ties: smallest index). ``chunk`` map rows are processed at a time
-    (default ``max_elements // Q``); ``prefilter`` is the precision of the screening pass (see the module
+    (default ``max_elements // Q``; ``max_elements`` defaults to ``CPU_MAX_ELEMENTS`` or
+    ``CUDA_MAX_ELEMENTS`` by the map's device); ``prefilter`` is the precision of the screening pass (see the module
     docstring; the result is the float32 one either way). Works on CPU or CUDA tensors; the query is moved to
     the map's device.
     """
@@ -206,6 +222,8 @@ def match_descriptors(
     if len(query) == 0 or len(map_rows) == 0:
         empty = torch.empty(0, dtype=torch.int64, device=map_rows.device)
         return Matches(empty, empty.clone(), torch.empty(0, dtype=torch.float32, device=map_rows.device))
+    if max_elements is None:
+        max_elements = CUDA_MAX_ELEMENTS if map_rows.device.type == "cuda" else CPU_MAX_ELEMENTS
     chunk = int(chunk) if chunk is not None else max(1, max_elements // len(query))
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 map rows, got {chunk}")
