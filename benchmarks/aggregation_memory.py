@@ -55,11 +55,12 @@ def main() -> None:
     elapsed = time.perf_counter() - start
     peak = (resident_kib("VmHWM") - before) * 1024
     entries = sets.num_entries
+    model = model_bytes(args.gaussians, entries, args.hits_per_view)
+    final = sets.num_entries * 12 + len(sets) * 20  # view id, weight, pixel; offsets, counts, psi
     print(
         f"{args.gaussians:,} Gaussians, {args.views} views, {args.hits_per_view:,} hits/view -> {entries:,} entries\n"
-        f"  measured peak added: {peak / 2**30:.2f} GiB   model: {model_bytes(args.gaussians, entries, args.hits_per_view) / 2**30:.2f} GiB\n"
-        f"  final weight sets:   {(sets.num_entries * 12 + len(sets) * 28) / 2**30:.2f} GiB   time {elapsed:.1f} s "
-        "(including making the fake hits)"
+        f"  measured peak added: {peak / 2**30:.2f} GiB   model: {model / 2**30:.2f} GiB\n"
+        f"  final weight sets:   {final / 2**30:.2f} GiB   time {elapsed:.1f} s (including making the fake hits)"
     )
 
 
