@@ -134,13 +134,13 @@ def _room_train(layout: Layout, n: int, generator: torch.Generator) -> tuple[tor
         [
             radii[:, 0] * torch.cos(theta),
             radii[:, 1] * torch.sin(theta),
-            0.08 * height * torch.sin(2 * theta + phase[1]) + _rand(generator, n, -0.05, 0.05),
+            0.12 * height * torch.sin(2 * theta + phase[1]) + _rand(generator, n, -0.05, 0.05),
         ],
         1,
     )
     swing = min(0.5, math.pi / n)
     yaw = theta + math.pi + swing * torch.sin(3 * theta + phase[2]) + _rand(generator, n, -0.1, 0.1)
-    pitch = -0.3 + 0.22 * torch.sin(2 * theta + phase[3]) + _rand(generator, n, -0.08, 0.08)
+    pitch = -0.12 + 0.25 * torch.sin(2 * theta + phase[3]) + _rand(generator, n, -0.08, 0.08)
     return eyes, eyes + _direction(yaw, pitch)
 
 
@@ -244,6 +244,13 @@ def _propose_query(
     return eye, target
 
 
+def evenly_spaced(count: int, at_most: int) -> torch.Tensor:
+    """Indices of at most ``at_most`` of ``count`` items, evenly spaced (all of them when count <= at_most)."""
+    if count <= at_most:
+        return torch.arange(count)
+    return torch.linspace(0, count - 1, at_most).round().long()
+
+
 def _coverage(
     surfaces: list[Surface],
     K: torch.Tensor,
@@ -253,7 +260,7 @@ def _coverage(
     train: torch.Tensor,
     step: int,
 ) -> float:
-    """Fraction of a grid of the view's pixels whose surface point is seen by at least two training views."""
+    """Fraction of a grid of the view's pixels whose surface point is seen by at least two of ``train``."""
     origins, directions = pixel_rays(K, pose, width, height, step)
     t, _ = raycast(surfaces, origins, directions)
     points = origins + t.clamp_max(1e9)[:, None] * directions
@@ -276,10 +283,13 @@ def query_poses(
     min_coverage: float = 0.6,
     attempts: int = 60,
 ) -> tuple[torch.Tensor, list[str]]:
-    """(n,4,4) query poses and their kinds (cycling ``QUERY_KINDS``): free of obstacles, not at a training
-    pose, with at least ``min_coverage`` of the view on surfaces seen by two training views (the best of
-    ``attempts`` candidates otherwise). Rolled up to 10 degrees."""
+    """(n,4,4) query poses and their kinds (cycling ``QUERY_KINDS``): free of obstacles, at least 5 cm
+    (façade: 50 cm) from every training camera, with at least ``min_coverage`` of the view on surfaces seen
+    by two training views (of at most 32 evenly spaced ones; the best of ``attempts`` candidates
+    otherwise). Rolled up to 10 degrees."""
     train_eyes = centres(train)
+    reference = train[evenly_spaced(len(train), 32)]
+    min_distance = 0.05 if layout.kind == "room" else 0.5
     step = max(1, min(width, height) // 12)
     poses, kinds = [], []
     for q in range(n):
@@ -290,9 +300,11 @@ def query_poses(
             margin = 0.05 if kind == "close" else 0.15
             if not bool(is_free(layout, eye[None], margin)[0]):
                 continue
+            if float((train_eyes - eye).norm(dim=1).min()) < min_distance:
+                continue
             roll = _rand(generator, 1, -0.17, 0.17)
             pose = look_at(eye[None], target[None], roll)[0]
-            score = _coverage(surfaces, K, pose, width, height, train, step)
+            score = _coverage(surfaces, K, pose, width, height, reference, step)
             if score > best_score:
                 best, best_score = pose, score
             if score >= min_coverage:

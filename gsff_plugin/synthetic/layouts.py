@@ -161,8 +161,8 @@ def facade_layout(
     half = width / 2
     side_length, side_height = 0.6 * depth, 0.7 * height
     surfaces: list[Surface] = [
-        Rect(_t(-half - 12, -depth - 5, 0), _t(width + 24, 0, 0), _t(0, depth + 7, 0), "tiles", gain=0.85),
-        Rect(_t(-half, 0, 0), _t(width, 0, 0), _t(0, 0, height), "facade", gain=_gain(generator)),
+        Rect(_t(-half - 2, -depth, 0), _t(width + 4, 0, 0), _t(0, depth, 0), "tiles", gain=0.85),
+        Rect(_t(-half - 2, 0, 0), _t(width + 4, 0, 0), _t(0, 0, height), "facade", gain=_gain(generator)),
         Rect(_t(-half - 2, -side_length, 0), _t(0, side_length, 0), _t(0, 0, side_height), "facade", _gain(generator)),
         Rect(_t(half + 2, 0, 0), _t(0, -side_length, 0), _t(0, 0, side_height), "facade", _gain(generator)),
     ]
@@ -170,14 +170,12 @@ def facade_layout(
     count = max(2, round(width / 7))
     for i in range(count + 1):
         x = -half + 0.6 + i * (width - 1.2) / count
-        surfaces += box(_t(x, -0.3, 0), _t(1.0, 0.6, height - 1.2), 0.0, stone, _gain(generator))
-    surfaces += box(_t(0, -0.45, height - 1.2), _t(width, 0.9, 0.7), 0.0, stone, _gain(generator))
+        surfaces += box(_t(x, -0.3, 0), _t(1.0, 0.6, height - 1.2), 0.0, stone, _gain(generator), ("-x", "+x", "-y"))
+    cornice_faces = ("-x", "+x", "-y", "top", "bottom")
+    surfaces += box(_t(0, -0.45, height - 1.2), _t(width, 0.9, 0.7), 0.0, stone, _gain(generator), cornice_faces)
+    entrance = _style(generator, ("leaves", "noise"))
     surfaces += box(
-        _t(0, -1.2, 0),
-        _t(0.2 * width, 2.4, 0.3 * height),
-        0.0,
-        _style(generator, ("leaves", "noise")),
-        _gain(generator),
+        _t(0, -1.2, 0), _t(0.2 * width, 2.4, 0.3 * height), 0.0, entrance, _gain(generator), ("-x", "+x", "-y", "top")
     )
     sizes = [
         _t(_uniform(generator, 1.5, 3.5), _uniform(generator, 0.6, 2.0), _uniform(generator, 0.6, 2.8))

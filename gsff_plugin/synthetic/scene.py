@@ -18,7 +18,7 @@ import torch
 from ..gaussians import Gaussians
 from ..views import View
 from .artefacts import add_artefacts
-from .cameras import depth_map, intrinsics, query_poses, train_poses, visible
+from .cameras import depth_map, evenly_spaced, intrinsics, query_poses, train_poses, visible
 from .imaging import degrade, render_views
 from .layouts import LAYOUTS, Layout, random_frame, texture_surfaces
 from .presets import NO_ARTEFACTS, Preset, get_preset
@@ -44,7 +44,8 @@ class SyntheticScene:
     is that name (relative to an images folder); ``query_kinds``: "between", "away" or "close" per query;
     ``train_images``/``query_images``: (3, H, W) float32 RGB in [0, 1] (None when not rendered; queries
     degraded); ``points_xyz (M,3) float64`` / ``points_rgb (M,3) uint8``: points on the surfaces seen by at
-    least two training views (the COLMAP points3D); ``spacing``: the surface splats' spacing in metres.
+    least two training views (of at most 24 evenly
+    spaced ones; the COLMAP points3D); ``spacing``: the surface splats' spacing in metres.
     """
 
     preset: Preset
@@ -95,7 +96,7 @@ def _build_gaussians(
         stage_generator(seed, "layout"), preset.extent, preset.num_boxes, preset.num_spheres
     )
     spacing = math.sqrt(total_area(layout.surfaces) / preset.num_gaussians)
-    surfaces = texture_surfaces(layout.surfaces, spacing / 2, stage_generator(seed, "textures"), photos)
+    surfaces = texture_surfaces(layout.surfaces, 0.75 * spacing, stage_generator(seed, "textures"), photos)
     splat_generator = stage_generator(seed, "splats")
     samples = SurfaceSamples.cat([s.grid_samples(spacing, splat_generator) for s in surfaces])
     surface_gaussians = flat_gaussians(samples, spacing, splat_generator)
@@ -187,7 +188,8 @@ def make_scene(
         layout, surfaces, preset.num_query, train, K, preset.width, preset.height, stage_generator(seed, "query")
     )
     candidates = sample_points(surfaces, 2 * preset.num_points3d, stage_generator(seed, "points"))
-    seen = visible(surfaces, candidates.points, K, train, preset.width, preset.height).sum(dim=0) >= 2
+    reference = train[evenly_spaced(len(train), 24)]
+    seen = visible(surfaces, candidates.points, K, reference, preset.width, preset.height).sum(dim=0) >= 2
     points = candidates.points[seen][: preset.num_points3d]
     colours = candidates.colours[seen][: preset.num_points3d]
 

@@ -41,16 +41,19 @@ def tangent_frames(normals: torch.Tensor, tangents: torch.Tensor, angles: torch.
 
 def flat_gaussians(samples: SurfaceSamples, spacing: float, generator: torch.Generator) -> Gaussians:
     """One flat Gaussian per sample: random in-plane orientation, tangent standard deviations around
-    0.65 ``spacing`` (log-normal, anisotropic up to 2:1), 0.02 ``spacing`` along the normal, opacity in
-    [0.85, 0.99], colour = the sample's colour with 3 % noise."""
+    0.75 ``spacing`` (log-normal, anisotropic up to 10:7), 0.02 ``spacing`` along the normal, opacity in
+    [0.9, 0.99] (opaque surfaces), colour = the sample's colour with 3 % noise. Near a surface's boundary
+    the tangent stds shrink to half the distance to it (at least 0.3 ``spacing``), so edges stay sharp."""
     n = len(samples)
     options = {"generator": generator, "dtype": torch.float64}
     angles = torch.rand(n, **options) * math.pi
     rotations = tangent_frames(samples.normals, samples.tangents, angles)
-    major = 0.65 * spacing * torch.exp(0.2 * torch.randn(n, **options))
-    minor = major * (0.5 + 0.5 * torch.rand(n, **options))
+    major = 0.75 * spacing * torch.exp(0.2 * torch.randn(n, **options))
+    minor = major * (0.7 + 0.3 * torch.rand(n, **options))
+    limit = (0.5 * samples.edge_distance).clamp_min(0.3 * spacing)
+    major, minor = torch.minimum(major, limit), torch.minimum(minor, limit)
     scales = torch.stack([major, minor, torch.full_like(major, 0.02 * spacing)], 1)
-    opacities = 0.85 + 0.14 * torch.rand(n, **options)
+    opacities = 0.9 + 0.09 * torch.rand(n, **options)
     colours = samples.colours * (1 + 0.03 * torch.randn(n, 1, generator=generator))
     return make_gaussians(samples.points, rotations, scales, opacities, colours)
 

@@ -8,7 +8,7 @@ float64 torch tensors in world units; texture coordinates ``uv`` in [0, 1]^2 (se
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import torch
 
@@ -60,7 +60,9 @@ class Rect:
         n = len(uv)
         tangent = (self.u / self.u.norm()).expand(n, 3)
         colours = sample_texture(self.texture, uv.float()) * self.gain
-        return SurfaceSamples(points, self.normal.expand(n, 3).clone(), tangent.clone(), colours.clamp(0, 1))
+        lu, lv = self.extent
+        edge = torch.minimum(torch.minimum(uv[:, 0], 1 - uv[:, 0]) * lu, torch.minimum(uv[:, 1], 1 - uv[:, 1]) * lv)
+        return SurfaceSamples(points, self.normal.expand(n, 3).clone(), tangent.clone(), colours.clamp(0, 1), edge)
 
     def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Ray parameter t > 0 of the hit of rays ``origins + t directions`` (both sides), inf where none."""
@@ -130,8 +132,9 @@ class Sphere:
         normals = local @ frame.T
         uv = torch.stack([longitude / (2 * math.pi), colatitude / math.pi], 1)
         colours = sample_texture(self.texture, uv.float()) * self.gain
+        edge = torch.full_like(longitude, math.inf)
         return SurfaceSamples(
-            self.centre + self.radius * normals, normals, tangent_local @ frame.T, colours.clamp(0, 1)
+            self.centre + self.radius * normals, normals, tangent_local @ frame.T, colours.clamp(0, 1), edge
         )
 
     def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
@@ -153,43 +156,52 @@ Surface = Rect | Sphere
 @dataclass
 class SurfaceSamples:
     """Points on surfaces: ``points (N,3)`` float64, unit ``normals (N,3)`` (front side), unit ``tangents (N,3)``
-    orthogonal to the normals, ``colours (N,3)`` float32 RGB in [0, 1]."""
+    orthogonal to the normals, ``colours (N,3)`` float32 RGB in [0, 1], ``edge_distance (N,)`` float64: the
+    distance to the surface's boundary (inf on spheres)."""
 
     points: torch.Tensor
     normals: torch.Tensor
     tangents: torch.Tensor
     colours: torch.Tensor
+    edge_distance: torch.Tensor
 
     @staticmethod
     def cat(parts: list[SurfaceSamples]) -> SurfaceSamples:
-        return SurfaceSamples(
-            *(torch.cat([getattr(p, f) for p in parts]) for f in ("points", "normals", "tangents", "colours"))
-        )
+        return SurfaceSamples(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(SurfaceSamples)))
 
     def __len__(self) -> int:
         return len(self.points)
 
 
+BOX_FACES = ("-x", "+x", "-y", "+y", "top", "bottom")
+
+
 def box(
-    centre: torch.Tensor, size: torch.Tensor, yaw: float, style: str, gain: float = 1.0, bottom: bool = False
+    centre: torch.Tensor,
+    size: torch.Tensor,
+    yaw: float,
+    style: str,
+    gain: float = 1.0,
+    faces: tuple[str, ...] = ("-x", "+x", "-y", "+y", "top"),
 ) -> list[Rect]:
-    """The faces of a box (front sides outward) of ``size (3,)`` = (length, width, height), its bottom face
-    centred at ``centre`` and turned by ``yaw`` (radians) about z; without the bottom face unless ``bottom``."""
+    """The ``faces`` (names in ``BOX_FACES``, in the box's own axes) of a box, front sides outward, of
+    ``size (3,)`` = (length, width, height), its bottom face centred at ``centre`` and turned by ``yaw``
+    (radians) about z. Leave out faces nobody sees (the bottom on the floor, a side against a wall)."""
     c, s = math.cos(yaw), math.sin(yaw)
     ex = torch.tensor([c, s, 0.0], dtype=torch.float64) * size[0]
     ey = torch.tensor([-s, c, 0.0], dtype=torch.float64) * size[1]
     ez = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) * size[2]
     corner = centre - ex / 2 - ey / 2
-    faces = [
-        (corner, ez, ey),  # -x side: z x y = -x
-        (corner + ex, ey, ez),  # +x side
-        (corner, ex, ez),  # -y side: x x z = -y
-        (corner + ey, ez, ex),  # +y side
-        (corner + ez, ex, ey),  # top
-    ]
-    if bottom:
-        faces.append((corner, ey, ex))
-    return [Rect(o, u, v, style, gain=gain) for o, u, v in faces]
+    # (origin, u, v) with u x v along the outward normal.
+    geometry = {
+        "-x": (corner, ez, ey),
+        "+x": (corner + ex, ey, ez),
+        "-y": (corner, ex, ez),
+        "+y": (corner + ey, ez, ex),
+        "top": (corner + ez, ex, ey),
+        "bottom": (corner, ey, ex),
+    }
+    return [Rect(*geometry[name], style, gain=gain) for name in faces]
 
 
 def raycast(

@@ -79,7 +79,8 @@ def dead_leaves(
 
     Radii (texels) follow the scale-invariant density r^-3 on [min_radius, max_radius]; colours are drawn
     from ``colours (C,3)``. Returns ``(image (3,H,W), covered (H,W) bool)``. Each shape is evaluated only in
-    its bounding square; shapes are processed in chunks of equal square size (powers of two).
+    a square around its bounding box; shapes are processed in chunks of equal square size (a ladder of
+    sizes growing by 25 %).
     """
     a, b = min_radius, max(max_radius, min_radius * 1.01)
     mean_r2 = 2 * a * a * b * b * math.log(b / a) / (b * b - a * a)
@@ -94,7 +95,10 @@ def dead_leaves(
     is_disc = torch.rand(count, generator=generator) < 0.5
     colour = colours[torch.randint(len(colours), (count,), generator=generator)]
     top = torch.full((height * width,), -1, dtype=torch.int64)
-    half = 2 ** torch.ceil(torch.log2(radius * math.sqrt(2) + 1)).long()
+    cos, sin = torch.cos(angle).abs(), torch.sin(angle).abs()
+    extent = torch.maximum(radius * cos + radius * aspect * sin, radius * sin + radius * aspect * cos)
+    ladder = torch.unique(torch.ceil(2 * 1.25 ** torch.arange(64, dtype=torch.float64)).long())
+    half = ladder[torch.searchsorted(ladder, torch.ceil(extent).long() + 1)]
     for size in torch.unique(half).tolist():
         ids = torch.nonzero(half == size).squeeze(1)
         offsets = torch.arange(-size, size + 1)
@@ -124,7 +128,7 @@ def _leaves_style(generator: torch.Generator, height: int, width: int) -> torch.
     background = octave_noise(generator, height, width, coarsest=2)
     image = colours[0][:, None, None] * (1 + 0.3 * background)
     size = max(height, width)
-    leaves, covered = dead_leaves(generator, height, width, colours, coverage=2.5, min_radius=3.0, max_radius=size / 5)
+    leaves, covered = dead_leaves(generator, height, width, colours, coverage=1.8, min_radius=3.0, max_radius=size / 5)
     image = torch.where(covered[None], leaves, image)
     return image * (1 + 0.12 * octave_noise(generator, height, width, coarsest=8))
 

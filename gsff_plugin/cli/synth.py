@@ -1,0 +1,66 @@
+"""``gsff synth``: write a synthetic scene with exact ground truth (COLMAP model, images, 3DGS, query list)."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "synth",
+        help="write a synthetic 3DGS scene with exact ground truth (for tests, benchmarks and a first run)",
+        description="Make a synthetic scene (textured surfaces covered by Gaussians, with the artefacts of "
+        "photometric training), render its training and query views, and write OUT/sparse (COLMAP model of the "
+        "training views), OUT/images, OUT/gaussians.ply, OUT/queries_with_intrinsics.txt and the ground truth "
+        "OUT/gt (COLMAP model of all views) and OUT/queries_gt.txt.",
+    )
+    parser.add_argument("--out", required=True, help="folder to write (must not exist unless --overwrite)")
+    parser.add_argument(
+        "--preset",
+        default="tiny",
+        choices=["tiny", "indoor", "outdoor"],
+        help="tiny: small room for tests; indoor: 7Scenes-like room; outdoor: Cambridge-like facade (default tiny)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
+    parser.add_argument("--num-train", type=int, help="training views (default: the preset's)")
+    parser.add_argument("--num-query", type=int, help="query views (default: the preset's)")
+    parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the preset's)")
+    parser.add_argument("--num-gaussians", type=int, help="surface Gaussians before artefacts (default: the preset's)")
+    parser.add_argument(
+        "--texture-images",
+        nargs="+",
+        default=(),
+        metavar="IMAGE",
+        help="photos to use as textures on posters and on every third surface",
+    )
+    parser.add_argument("--no-artefacts", action="store_true", help="only clean surface Gaussians")
+    parser.add_argument("--device", default="cpu", help="where to render: cpu | cuda (default cpu)")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import logger
+    from ..adapters.synthetic_io import write_scene
+    from ..synthetic import make_scene
+
+    logger.info("making the %r scene (seed %d) and rendering its views", args.preset, args.seed)
+    scene = make_scene(
+        args.preset,
+        args.seed,
+        num_train=args.num_train,
+        num_query=args.num_query,
+        size=tuple(args.size) if args.size else None,
+        num_gaussians=args.num_gaussians,
+        texture_images=args.texture_images,
+        artefacts=not args.no_artefacts,
+        device=args.device,
+    )
+    out = write_scene(scene, args.out, overwrite=args.overwrite)
+    logger.info(
+        "wrote %s: %d Gaussians, %d training views, %d queries, %d points3D",
+        out,
+        len(scene.gaussians),
+        len(scene.train_views),
+        len(scene.query_views),
+        len(scene.points_xyz),
+    )
+    return 0
