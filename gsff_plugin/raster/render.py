@@ -15,7 +15,7 @@ from ..gaussians import SH_C0, Gaussians
 from .projection import camera_tensors, project
 from .tiles import build_tile_lists, tile_pixels
 from .torch_backend import T_MIN, composite
-from .weights import DEFAULT_BUDGET
+from .weights import DEFAULT_BUDGET, TORCH_BLOCK
 
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
@@ -38,15 +38,15 @@ def render(gaussians: Gaussians, K, cam_from_world, width: int, height: int, bac
     background = torch.as_tensor(background, dtype=torch.float32, device=device).reshape(3)
     projected = project(gaussians, K, cam_from_world, width, height)
     opacities = gaussians.opacities.to(torch.float32)
-    lists = build_tile_lists(projected, opacities, width, height, budget)
+    lists = build_tile_lists(projected, opacities, width, height, budget, TORCH_BLOCK)
     if sh_degree == 0:
         colors = gaussians.rgb.to(torch.float32)
     else:
         *_, R, t = camera_tensors(K, cam_from_world, width, height, device)
         directions = gaussians.means.to(torch.float64) + (R.T @ t)  # mean - camera centre
         colors = sh_colors(gaussians.sh, directions, sh_degree)
-    pixels = tile_pixels(width, height, device)
-    result = composite(lists, projected.means2d, projected.conics, opacities, pixels, width, stop=T_MIN,
+    pixels = tile_pixels(width, height, TORCH_BLOCK, device)
+    result = composite(lists, projected.means2d, projected.conics, opacities, pixels, stop=T_MIN,
                        budget=budget, colors=colors)
     inside = pixels >= 0
     transmittance = torch.empty(height * width, dtype=torch.float32, device=device)

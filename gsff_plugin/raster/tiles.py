@@ -1,10 +1,13 @@
-"""Per-tile lists of Gaussians in front-to-back order (Inria's duplicateWithKeys + radix sort).
+"""Per-block lists of Gaussians in front-to-back order (Inria's duplicateWithKeys + radix sort).
 
-A Gaussian belongs to every 16x16 tile its radius box touches (``Projected.tile_rects``), ordered by float64
-depth, ties by index (Inria's stable sort keeps the index order). Pairs that provably add nothing are left
-out, which changes no result: Gaussians with opacity < 1/255, and tiles outside the box where
-``opacity * exp(-0.5 d^T conic d) >= 1/255`` can hold for a pixel centre (such contributions are skipped by
-the renderer and leave the transmittance unchanged).
+Inria: a Gaussian belongs to every 16x16 tile its radius box touches (``Projected.tile_rects``), ordered by
+float64 depth, ties by index (Inria's stable sort keeps the index order). Here the lists are made for square
+blocks of ``block`` pixels (a divisor of 16, numbered row-major): a block's list is its tile's list without
+the pairs that provably add nothing, so every pixel composites the same Gaussians in the same order as in
+Inria. Left out: Gaussians with opacity < 1/255, and blocks outside the box of pixel centres where
+``opacity exp(-0.5 d^T conic d) >= 1/255`` can hold (such contributions are skipped and leave the
+transmittance unchanged). Small blocks keep the lists short where Gaussians are a few pixels wide (the torch
+backend); 16 is Inria's tiling (the Triton backend).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .projection import TILE, Projected, tiles_x, tiles_y
+from .projection import TILE, Projected
 
 ALPHA_MIN = 1.0 / 255.0
 SUPPORT_MARGIN = 1e-3
@@ -22,63 +25,93 @@ SUPPORT_MARGIN = 1e-3
 
 @dataclass
 class TileLists:
-    """Gaussian ids (P,) int64 grouped by tile (row-major tile index), front to back inside a tile;
-    ``offsets (num_tiles + 1,)`` int64 (tile k's entries are ``ids[offsets[k]:offsets[k + 1]]``);
-    ``box_pairs``: the number of Gaussian-tile pairs of the radius boxes (Inria's list length)."""
+    """Gaussian ids (P,) int64 grouped by block (row-major), front to back inside a block; ``offsets
+    (num_blocks + 1,)`` int64 (block k's entries are ``ids[offsets[k]:offsets[k + 1]]``); ``origins
+    (2, num_blocks)`` int64 pixel x, y of each block's top-left pixel; ``block``: the block edge in pixels;
+    ``box_pairs``: the Gaussian-tile pairs of the 16x16 radius boxes (the length of Inria's list)."""
 
     ids: torch.Tensor
     offsets: torch.Tensor
+    origins: torch.Tensor
+    block: int
     box_pairs: int
 
 
 def build_tile_lists(projected: Projected, opacities: torch.Tensor, width: int, height: int,
-                     budget: int) -> TileLists:
-    """Tile lists for one view; ``budget`` bounds the pairs expanded per step."""
+                     budget: int, block: int = TILE) -> TileLists:
+    """Block lists for one view; ``budget`` bounds the pairs expanded per step."""
+    if TILE % block:
+        raise ValueError(f"block = {block}: must divide the tile size {TILE}")
     device = projected.means2d.device
-    num_tiles = tiles_x(width) * tiles_y(height)
+    grid_x, grid_y = -(-width // block), -(-height // block)
     rects = projected.tile_rects(width, height)
     box_pairs = int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum())
-    rects = _shrink_to_support(rects, projected, opacities, width, height)
-    counts = (rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])
+    # Inria's tile box (in blocks) cut to the blocks of the pixels where alpha >= 1/255 is possible.
+    support = _support_pixels(projected, opacities, width, height)
+    scale = TILE // block
+    low = torch.maximum(rects[:, :2] * scale, support[:, :2] // block)
+    high = torch.minimum(rects[:, 2:] * scale, support[:, 2:] // block + 1)
+    high = torch.minimum(high, torch.tensor([grid_x, grid_y], device=device))
+    size = (high - low).clamp(min=0)
+    counts = size[:, 0] * size[:, 1]
     candidates = torch.nonzero(counts > 0).squeeze(1)
-    order = torch.sort(projected.depths[candidates], stable=True).indices
-    candidates = candidates[order]
-    counts = counts[candidates]
-    total = int(counts.sum())
-    if total == 0:
-        return TileLists(torch.zeros(0, dtype=torch.int64, device=device),
-                         torch.zeros(num_tiles + 1, dtype=torch.int64, device=device), box_pairs)
-    # Expand (Gaussian, tile) pairs in depth order, a bounded number at a time.
-    x0, y0 = rects[candidates, 0], rects[candidates, 1]
-    width_tiles = rects[candidates, 2] - x0
+    candidates = candidates[torch.sort(projected.depths[candidates], stable=True).indices]
+    boxes = torch.cat([low[candidates], size[candidates, :1]], dim=1).to(torch.int32)  # x0, y0, width
+    blocks, rows = _expand_pairs(boxes, counts[candidates], grid_x, budget)
+    ids = candidates[rows]  # rows ascend: a cheap gather before the random one
+    del rows
+    ids = ids[torch.sort(blocks, stable=True).indices]
+    offsets = torch.zeros(grid_x * grid_y + 1, dtype=torch.int64, device=device)
+    offsets[1:] = torch.cumsum(torch.bincount(blocks, minlength=grid_x * grid_y), 0)
+    return TileLists(ids, offsets, block_origins(width, height, block, device), block, box_pairs)
+
+
+def block_origins(width: int, height: int, block: int, device: torch.device) -> torch.Tensor:
+    """(2, num_blocks) int64 x, y of each block's top-left pixel (blocks row-major)."""
+    grid_x, grid_y = -(-width // block), -(-height // block)
+    y, x = torch.meshgrid(torch.arange(grid_y, device=device) * block, torch.arange(grid_x, device=device) * block,
+                          indexing="ij")
+    return torch.stack([x.reshape(-1), y.reshape(-1)])
+
+
+def tile_pixels(width: int, height: int, block: int, device: torch.device) -> torch.Tensor:
+    """(block^2, num_blocks) int64 flat pixel index ``y * width + x`` of each block's pixels (pixel-major:
+    row ``ly * block + lx`` inside the block); -1 for positions outside the image."""
+    origin = block_origins(width, height, block, device)
+    local = torch.arange(block, device=device)
+    x = (origin[0][None, None, :] + local[None, :, None]).expand(block, block, -1)  # (ly, lx, block)
+    y = (origin[1][None, None, :] + local[:, None, None]).expand(block, block, -1)
+    index = torch.where((x < width) & (y < height), y * width + x, -1)
+    return index.reshape(block * block, -1)
+
+
+def _expand_pairs(boxes: torch.Tensor, counts: torch.Tensor, grid_x: int,
+                  budget: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(block int32, row int64) of every (row, block) pair of ``boxes (n, 3)`` int32 ``[x0, y0, width]`` in
+    blocks with ``counts (n,)`` blocks each, in row order; a bounded number of pairs per step."""
+    device = boxes.device
     ends = torch.cumsum(counts, 0)
+    table = torch.cat([boxes, (ends - counts).to(torch.int32)[:, None]], dim=1)  # + first pair index
     step = max(1, budget // 4)
-    tiles, ranks = [], []
-    start_rank = 0
-    while start_rank < len(candidates):
-        first = int(ends[start_rank - 1]) if start_rank else 0
-        stop_rank = max(int(torch.searchsorted(ends, first + step, right=True)), start_rank + 1)
-        rank = torch.arange(start_rank, stop_rank, device=device)
-        rank = torch.repeat_interleave(rank, counts[start_rank:stop_rank])
-        local = torch.arange(first, int(ends[stop_rank - 1]), device=device) - (ends[rank] - counts[rank])
-        row, col = local // width_tiles[rank], local % width_tiles[rank]
-        tile = (y0[rank] + row) * tiles_x(width) + x0[rank] + col
-        tiles.append(tile.to(torch.int32))
-        ranks.append(rank)
-        start_rank = stop_rank
-    tile = torch.cat(tiles)
-    rank = torch.cat(ranks)
-    del tiles, ranks
-    by_tile = torch.sort(tile, stable=True).indices
-    ids = candidates[rank[by_tile]]
-    offsets = torch.zeros(num_tiles + 1, dtype=torch.int64, device=device)
-    offsets[1:] = torch.cumsum(torch.bincount(tile.to(torch.int64), minlength=num_tiles), 0)
-    return TileLists(ids, offsets, box_pairs)
+    blocks, rows = [], []
+    start = 0
+    while start < len(counts):
+        first = int(ends[start - 1]) if start else 0
+        stop = max(int(torch.searchsorted(ends, first + step, right=True)), start + 1)
+        row = torch.repeat_interleave(torch.arange(start, stop, device=device), counts[start:stop])
+        x0, y0, span, row_first = table.index_select(0, row).unbind(1)
+        local = torch.arange(first, int(ends[stop - 1]), device=device, dtype=torch.int32) - row_first
+        blocks.append((y0 + local // span) * grid_x + x0 + local % span)
+        rows.append(row)
+        start = stop
+    if not blocks:
+        return torch.zeros(0, dtype=torch.int32, device=device), torch.zeros(0, dtype=torch.int64, device=device)
+    return torch.cat(blocks), torch.cat(rows)
 
 
-def _shrink_to_support(rects: torch.Tensor, projected: Projected, opacities: torch.Tensor,
-                       width: int, height: int) -> torch.Tensor:
-    """Intersect the radius boxes with the tiles holding a pixel centre where alpha >= 1/255 is possible.
+def _support_pixels(projected: Projected, opacities: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """(N, 4) int64 inclusive pixel box ``[x0, y0, x1, y1]`` of the pixel centres where alpha >= 1/255 is
+    possible, clipped to the image; empty (x1 < x0) where there are none.
 
     That region is the ellipse ``d^T conic d <= 2 ln(255 opacity)``; its axis-aligned half-widths are
     ``sqrt(2 ln(255 opacity) cov_xx)`` and ``sqrt(... cov_yy)`` with cov = conic^-1.
@@ -91,32 +124,11 @@ def _shrink_to_support(rects: torch.Tensor, projected: Projected, opacities: tor
     level = level.clamp(min=0) * (1 + SUPPORT_MARGIN) + SUPPORT_MARGIN
     det = torch.where(usable, det, torch.ones_like(det))
     half = torch.stack([torch.sqrt(level * c / det), torch.sqrt(level * a / det)], dim=1)
-    # Pixels whose centre x + 0.5 lies in [mx - hx, mx + hx]; then the tiles holding them.
-    low = torch.ceil(projected.means2d - half - 0.5)
+    # Pixels whose centre x + 0.5 lies in [mx - hx, mx + hx].
+    low = torch.ceil(projected.means2d - half - 0.5).clamp(min=0)
     high = torch.floor(projected.means2d + half - 0.5)
-    size = torch.tensor([width - 1, height - 1], dtype=torch.float64, device=rects.device)
-    low = torch.minimum(low.clamp(min=0), size + 1)
-    high = torch.minimum(high, size)
-    low_tile = torch.floor(low / TILE).to(torch.int64)
-    high_tile = torch.floor(high / TILE).to(torch.int64) + 1  # exclusive; negative high gives an empty range
-    x0 = torch.maximum(rects[:, 0], low_tile[:, 0])
-    y0 = torch.maximum(rects[:, 1], low_tile[:, 1])
-    x1 = torch.minimum(rects[:, 2], high_tile[:, 0])
-    y1 = torch.minimum(rects[:, 3], high_tile[:, 1])
-    empty = ~usable | (low > high).any(1) | (x1 <= x0) | (y1 <= y0)
-    x1 = torch.where(empty, x0, x1)
-    y1 = torch.where(empty, y0, y1)
-    return torch.stack([x0, y0, x1, y1], dim=1)
-
-
-
-def tile_pixels(width: int, height: int, device: torch.device) -> torch.Tensor:
-    """(num_tiles, 256) int64 flat pixel index ``y * width + x`` of each tile's pixels, row-major inside the
-    tile (local index ``ly * 16 + lx``); -1 for positions outside the image."""
-    local = torch.arange(TILE, device=device)
-    ty, tx = torch.meshgrid(torch.arange(tiles_y(height), device=device),
-                            torch.arange(tiles_x(width), device=device), indexing="ij")
-    y = (ty.reshape(-1, 1, 1) * TILE + local.reshape(1, TILE, 1)).expand(-1, TILE, TILE)
-    x = (tx.reshape(-1, 1, 1) * TILE + local.reshape(1, 1, TILE)).expand(-1, TILE, TILE)
-    index = torch.where((x < width) & (y < height), y * width + x, -1)
-    return index.reshape(-1, TILE * TILE)
+    high = torch.minimum(high, torch.tensor([width - 1.0, height - 1.0], dtype=torch.float64, device=low.device))
+    empty = ~usable | (low > high).any(1)
+    low = torch.where(empty[:, None], torch.zeros_like(low), low)
+    high = torch.where(empty[:, None], torch.full_like(high, -1.0), high)
+    return torch.cat([low, high], dim=1).to(torch.int64)

@@ -16,12 +16,14 @@ import torch
 
 from ..errors import InvalidConfigError
 from ..gaussians import Gaussians
-from .projection import project, tiles_x, tiles_y
+from .projection import project
 from .tiles import build_tile_lists, tile_pixels
 from .torch_backend import composite, unpack_keys
 
 DEFAULT_BUDGET = 1 << 22
 """Gaussian-pixel elements per compositing step (about 16 MB per float32 temporary)."""
+TORCH_BLOCK = 4
+"""Block edge (pixels) of the torch backend's lists: short lists where Gaussians are a few pixels wide."""
 BACKENDS = ("auto", "torch", "triton")
 
 
@@ -29,7 +31,8 @@ BACKENDS = ("auto", "torch", "triton")
 class ViewHits:
     """The Gaussians of one view with max weight >= tau: ``gaussian_ids (M,)`` int64 ascending (indices into
     the Gaussians), ``weights (M,)`` float32, ``pixels (M,)`` int64 ``y * width + x``; on the Gaussians'
-    device. ``stats``: counts of the work done (``box_pairs``, ``pairs``, ``elements``, ``backend``)."""
+    device. ``stats``: the work done (``backend``, ``box_pairs`` of Inria's 16x16 lists, ``pairs`` and
+    ``blocks`` of the backend's lists, Gaussian-pixel ``elements`` evaluated)."""
 
     gaussian_ids: torch.Tensor
     weights: torch.Tensor
@@ -55,22 +58,23 @@ def view_max_weights(gaussians: Gaussians, K, cam_from_world, width: int, height
     chosen = resolve_backend(backend, gaussians.device)
     projected = project(gaussians, K, cam_from_world, width, height)
     opacities = gaussians.opacities.to(torch.float32)
-    lists = build_tile_lists(projected, opacities, width, height, budget)
     device = gaussians.device
     if chosen == "triton":
-        from .triton_backend import max_weight_keys
+        from .triton_backend import TRITON_BLOCK, max_weight_keys
 
+        lists = build_tile_lists(projected, opacities, width, height, budget, TRITON_BLOCK)
         best = max_weight_keys(lists, projected.means2d, projected.conics, opacities, width, height, tau)
         elements = None
     else:
-        pixels = tile_pixels(width, height, device)
-        result = composite(lists, projected.means2d, projected.conics, opacities, pixels, width, stop=tau,
+        lists = build_tile_lists(projected, opacities, width, height, budget, TORCH_BLOCK)
+        pixels = tile_pixels(width, height, TORCH_BLOCK, device)
+        result = composite(lists, projected.means2d, projected.conics, opacities, pixels, stop=tau,
                            budget=budget, tau=tau)
         best, elements = result.best, result.elements
     ids = torch.nonzero(best > 0).squeeze(1)
     weights, pixels = unpack_keys(best[ids])
     stats = {"backend": chosen, "box_pairs": lists.box_pairs, "pairs": int(lists.ids.numel()),
-             "tiles": tiles_x(width) * tiles_y(height), "elements": elements}
+             "blocks": lists.offsets.numel() - 1, "elements": elements}
     return ViewHits(ids, weights, pixels, stats)
 
 
