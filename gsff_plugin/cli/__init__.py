@@ -17,6 +17,7 @@ from ..errors import GSFFError
 
 SUBCOMMAND_MODULES = [
     "eval",
+    "datasets",
     "synth",
 ]
 """Module names (in this package) of the subcommands, in the order ``gsff --help`` lists them."""
