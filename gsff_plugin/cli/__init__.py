@@ -16,6 +16,9 @@ from .. import __version__, logger
 from ..errors import GSFFError
 
 SUBCOMMAND_MODULES = [
+    "demo",
+    "build",
+    "localize",
     "eval",
     "datasets",
     "synth",

@@ -1,0 +1,77 @@
+"""The built-in demo: a synthetic scene -> SplitGS-Loc map -> localized queries -> errors, on the CPU.
+
+Every file it writes is what a real user has or gets: the scene folder (COLMAP model, images, 3DGS PLY, query
+list, ground truth), the map folder and the hloc results with their statistics.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from . import logger
+
+DEMO_PRESET = "tiny"
+
+
+def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, method: str = "split",
+             device: str = "auto", overwrite: bool = False) -> dict:
+    """Run the whole pipeline on a synthetic scene in ``out_dir``; returns the eval summary plus map facts.
+
+    ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses.
+    """
+    from .adapters import read_results
+    from .adapters.atomic import atomic_write_text
+    from .adapters.synthetic_io import write_scene
+    from .build import build_map
+    from .eval.metrics import compute_errors, summarize
+    from .localize import localize
+    from .synthetic import make_scene
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scene_dir, map_dir, results_path = out_dir / "scene", out_dir / "map", out_dir / "results.txt"
+    seconds = {}
+
+    clock = time.perf_counter()
+    logger.info("step 1/4: making the synthetic '%s' scene (seed %d): textured surfaces covered by Gaussians, "
+                "training and query cameras, rendered images -> %s", preset, seed, scene_dir)
+    scene = make_scene(preset, seed=seed)
+    write_scene(scene, scene_dir, overwrite=overwrite)
+    seconds["scene"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    logger.info("step 2/4: building the %s map: weights of every Gaussian in every training view, "
+                "sampling, one descriptor per Gaussian -> %s", "SplitGS-Loc" if method == "split" else "PlugGS-Loc",
+                map_dir)
+    gsff_map = build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", map_dir,
+                         method=method, device=device, overwrite=overwrite)
+    seconds["build"] = time.perf_counter() - clock
+
+    clock = time.perf_counter()
+    logger.info("step 3/4: localizing the %d query images: keypoints, nearest map descriptor, pycolmap PnP "
+                "-> %s", len(scene.query_views), results_path)
+    localize(map_dir, scene_dir / "queries_with_intrinsics.txt", scene_dir / "images", results_path, device=device)
+    seconds["localize"] = time.perf_counter() - clock
+
+    logger.info("step 4/4: scoring the poses against the exact ground truth %s", scene_dir / "queries_gt.txt")
+    summary = summarize(compute_errors(read_results(scene_dir / "queries_gt.txt"), read_results(results_path)))
+    summary.update(map_points=len(gsff_map), map_mb=gsff_map.size_mb(), seconds=seconds,
+                   stage_seconds=gsff_map.stats["timings"])
+    table = format_table(summary)
+    atomic_write_text(out_dir / "demo.md", table + "\n")
+    print(table)
+    return summary
+
+
+def format_table(summary: dict) -> str:
+    """A short markdown table of the demo's outcome."""
+    rows = [
+        ("queries localized", f"{summary['num_localized']} / {summary['num_queries']}"),
+        ("median error", f"{summary['median_t_cm']:.2f} cm / {summary['median_r_deg']:.3f} deg"),
+        ("recall at 5 cm / 5 deg", f"{100 * summary['recall']['5cm5deg']:.1f} %"),
+        ("map", f"{summary['map_points']} points, {summary['map_mb']:.2f} MB"),
+        ("time", ", ".join(f"{k} {v:.1f} s" for k, v in summary["seconds"].items())),
+        ("build stages", ", ".join(f"{k} {v:.1f} s" for k, v in summary["stage_seconds"].items())),
+    ]
+    return "\n".join(["| | |", "|---|---|"] + [f"| {name} | {value} |" for name, value in rows])

@@ -1,0 +1,231 @@
+"""Localization of query images against a GSFF map: keypoints, direct 2D-3D matching, pycolmap absolute pose.
+
+``localize_image`` handles one query with the map already loaded (for applications); ``localize`` runs a batch
+from an hloc query list and writes hloc results, per-query JSON-lines statistics and a summary. A query that
+fails (unreadable image, too few matches, PnP failure) is recorded with its reason and left out of the results;
+the batch goes on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import logger
+from .devices import resolve_device
+from .errors import GSFFError, MapFormatError
+from .features import get_extractor
+from .gsff_map import GSFFMap
+from .matching import many_to_one_count, match_descriptors
+from .progress import progress
+from .views import working_size
+
+REFERENCE_EDGE = 640
+"""Longest image edge (px) at which ``ransac_max_error`` is given; it is scaled with the working resolution."""
+
+MIN_MATCHES = 4
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Query-side settings (STDLoc's, see REFERENCE.md). ``ransac_max_error`` is in px at a 640 px longest edge."""
+
+    num_keypoints: int = 2048
+    match_threshold: float = 0.0
+    mutual: bool = False
+    ransac_max_error: float = 12.0
+    min_trials: int = 1000
+    max_trials: int = 100000
+    confidence: float = 0.99999
+    seed: int = 0
+
+    @staticmethod
+    def preset(name: str, **overrides) -> LocalizerConfig:
+        """``default`` (STDLoc's accurate setting) or ``fast`` (threshold 0.5, 100..1000 RANSAC trials)."""
+        presets = {
+            "default": LocalizerConfig(),
+            "fast": LocalizerConfig(match_threshold=0.5, min_trials=100, max_trials=1000),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown localizer preset {name!r}; choose one of {sorted(presets)}")
+        return dataclasses.replace(presets[name], **{k: v for k, v in overrides.items() if v is not None})
+
+
+@dataclass
+class LocalizationResult:
+    """One query's outcome. ``cam_from_world`` (4x4 world-to-camera) is None when ``success`` is False."""
+
+    name: str
+    success: bool
+    cam_from_world: np.ndarray | None
+    num_keypoints: int = 0
+    num_matches: int = 0
+    num_many_to_one: int = 0
+    num_inliers: int = 0
+    reason: str = ""
+    extract_ms: float = 0.0
+    match_ms: float = 0.0
+    pnp_ms: float = 0.0
+
+    def stats(self) -> dict:
+        """The JSON-lines record (everything but the pose)."""
+        record = dataclasses.asdict(self)
+        record.pop("cam_from_world")
+        return record
+
+
+def _resize_to_map(image: torch.Tensor, camera, max_size: int):
+    """Resize a (3,H,W) image to the map's working resolution and return it with a rescaled copy of ``camera``."""
+    import pycolmap
+
+    height, width = image.shape[1:]
+    if (camera.width, camera.height) != (width, height):
+        raise GSFFError(
+            f"the query camera is {camera.width}x{camera.height} but its image is {width}x{height}: "
+            "give the intrinsics of the image as stored"
+        )
+    target = working_size(width, height, max_size)
+    camera = pycolmap.Camera(camera.todict())
+    if target != (width, height):
+        image = torch.nn.functional.interpolate(image[None], size=(target[1], target[0]), mode="area")[0]
+        camera.rescale(target[0], target[1])
+    return image, camera
+
+
+def localize_image(
+    gsff_map: GSFFMap,
+    image: torch.Tensor,
+    camera,
+    config: LocalizerConfig | None = None,
+    name: str = "",
+    device: str | torch.device = "cpu",
+) -> LocalizationResult:
+    """Localize one query image (3,H,W float [0,1], RGB) taken by ``camera`` (a pycolmap.Camera of that image).
+
+    The image is resized to the map's working resolution and the camera rescaled to match; keypoints come from
+    the map's extractor; each keypoint is matched to its nearest map descriptor by cosine; the pose comes from
+    pycolmap's RANSAC + refinement with COLMAP-convention points.
+    """
+    from .adapters.pose import estimate_pose
+
+    config = config or LocalizerConfig()
+    extractor = get_extractor(gsff_map.extractor, device)
+    image, camera = _resize_to_map(image, camera, gsff_map.max_size)
+
+    start = time.perf_counter()
+    keypoints = extractor.detect(image.to(device), num_keypoints=config.num_keypoints)
+    extract_ms = 1e3 * (time.perf_counter() - start)
+
+    start = time.perf_counter()
+    map_descriptors = gsff_map.descriptors_on(device)
+    matches = match_descriptors(keypoints.descriptors, map_descriptors, threshold=config.match_threshold,
+                                mutual=config.mutual)
+    match_ms = 1e3 * (time.perf_counter() - start)
+    result = LocalizationResult(
+        name=name, success=False, cam_from_world=None, num_keypoints=len(keypoints.points),
+        num_matches=len(matches.query_idx), num_many_to_one=many_to_one_count(matches.map_idx),
+        extract_ms=extract_ms, match_ms=match_ms,
+    )
+    if result.num_matches < MIN_MATCHES:
+        result.reason = f"too few matches ({result.num_matches} < {MIN_MATCHES})"
+        return result
+
+    start = time.perf_counter()
+    points2d = keypoints.points[matches.query_idx.cpu()].double().cpu().numpy()
+    points3d = gsff_map.xyz[matches.map_idx.cpu().numpy()]
+    estimate = estimate_pose(
+        points2d, points3d, camera,
+        max_error=config.ransac_max_error * max(camera.width, camera.height) / REFERENCE_EDGE,
+        min_trials=config.min_trials, max_trials=config.max_trials, confidence=config.confidence, seed=config.seed,
+    )
+    result.pnp_ms = 1e3 * (time.perf_counter() - start)
+    if estimate is None:
+        result.reason = "absolute pose estimation failed"
+        return result
+    result.success = True
+    result.cam_from_world = estimate.cam_from_world
+    result.num_inliers = int(estimate.num_inliers)
+    return result
+
+
+def localize(
+    map_dir: str | Path,
+    queries: str | Path,
+    images_dir: str | Path,
+    out: str | Path,
+    config: LocalizerConfig | None = None,
+    device: str = "auto",
+) -> list[LocalizationResult]:
+    """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
+    ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results."""
+    from .adapters.atomic import atomic_write_text
+    from .adapters.hloc_io import read_query_list, write_results
+    from .adapters.images import read_image
+
+    config = config or LocalizerConfig()
+    device = resolve_device(device)
+    gsff_map = GSFFMap.load(map_dir, with_tracks=False)
+    if len(gsff_map) == 0:
+        raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
+    query_list = read_query_list(queries)
+    images_dir = Path(images_dir)
+    results = []
+    for name, camera in progress(query_list, desc="localize", unit="query"):
+        try:
+            image = read_image(images_dir / name)
+        except GSFFError as error:
+            results.append(LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error)))
+            continue
+        try:
+            result = localize_image(gsff_map, image, camera, config, name=name, device=device)
+        except GSFFError as error:
+            result = LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error))
+        results.append(result)
+        if not result.success:
+            logger.warning("query %s not localized: %s", name, result.reason)
+
+    out = Path(out)
+    write_results(out, {r.name: r.cam_from_world for r in results if r.success})
+    stats_path, summary_path = stats_paths(out)
+    atomic_write_text(stats_path, "".join(json.dumps(r.stats()) + "\n" for r in results))
+    summary = summarize(results, config)
+    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    logger.info(
+        "localized %d / %d queries; mean %.0f matches, %.0f inliers; %.0f ms extract, %.1f ms match, %.1f ms PnP",
+        summary["num_localized"], summary["num_queries"], summary["mean_matches"], summary["mean_inliers"],
+        summary["mean_extract_ms"], summary["mean_match_ms"], summary["mean_pnp_ms"],
+    )
+    return results
+
+
+def stats_paths(results_path: Path) -> tuple[Path, Path]:
+    """Paths of the per-query JSON-lines statistics and the summary written beside a results file."""
+    return (results_path.with_name(results_path.stem + "_stats.jsonl"),
+            results_path.with_name(results_path.stem + "_summary.json"))
+
+
+def summarize(results: list[LocalizationResult], config: LocalizerConfig) -> dict:
+    """Counts and means over the queries (means over all queries, failed ones included, as the paper's Table 4)."""
+    def mean(field: str) -> float:
+        return float(np.mean([getattr(r, field) for r in results])) if results else 0.0
+
+    return {
+        "num_queries": len(results),
+        "num_localized": sum(r.success for r in results),
+        "failed": {r.name: r.reason for r in results if not r.success},
+        "mean_keypoints": mean("num_keypoints"),
+        "mean_matches": mean("num_matches"),
+        "mean_many_to_one": mean("num_many_to_one"),
+        "mean_inliers": mean("num_inliers"),
+        "mean_extract_ms": mean("extract_ms"),
+        "mean_match_ms": mean("match_ms"),
+        "mean_pnp_ms": mean("pnp_ms"),
+        "config": dataclasses.asdict(config),
+    }
+
