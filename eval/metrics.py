@@ -77,9 +77,22 @@ def camera_centers(cam_from_world: np.ndarray) -> np.ndarray:
     return -np.einsum("nji,nj->ni", rotations, translations)
 
 
+def nearest_rotations(matrices: np.ndarray) -> np.ndarray:
+    """(N,3,3) nearest rotation matrices (Frobenius norm, via SVD) of almost-orthonormal (N,3,3) matrices.
+
+    Poses read from files (e.g. 7Scenes ``pose.txt``) are orthonormal to a few 1e-4 only; without this, the
+    trace of ``R_gt^T R_est`` can exceed 3 and clip a real error of tenths of a degree to 0.
+    """
+    u, _, vt = np.linalg.svd(matrices)
+    fix = np.ones(matrices.shape[:-1])
+    fix[..., -1] = np.sign(np.linalg.det(u @ vt))
+    return (u * fix[..., None, :]) @ vt
+
+
 def rotation_errors_deg(r_gt: np.ndarray, r_est: np.ndarray) -> np.ndarray:
-    """(N,) angles in degrees of ``R_gt^T R_est`` for (N,3,3) rotations (cosine clipped to [-1, 1])."""
-    trace = np.einsum("nij,nij->n", r_gt, r_est)  # trace(R_gt^T R_est)
+    """(N,) angles in degrees of ``R_gt^T R_est`` for (N,3,3) rotations, each first made exactly orthonormal
+    (``nearest_rotations``); the cosine is clipped to [-1, 1]."""
+    trace = np.einsum("nij,nij->n", nearest_rotations(r_gt), nearest_rotations(r_est))  # trace(R_gt^T R_est)
     return np.degrees(np.arccos(np.clip((trace - 1) / 2, -1.0, 1.0)))
 
 

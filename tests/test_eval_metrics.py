@@ -173,3 +173,14 @@ def test_missing_estimates_count_as_failures(tmp_path):
     assert np.isinf(t_cm).sum() == 1
     assert summary["median_t_cm"] == pytest.approx(np.median(t_cm), rel=1e-9)
     assert summary["recall"]["5cm5deg"] == pytest.approx(np.mean(np.maximum(t_cm, r_deg) < 5), abs=1e-9)
+
+
+def test_rotation_error_of_slightly_non_orthonormal_poses_is_not_clipped_to_zero():
+    """A 0.5 deg rotation stored with a 2e-4 scale error (as 7Scenes pose.txt files are) keeps its 0.5 deg."""
+    from gsff_plugin.eval.metrics import rotation_errors_deg
+
+    angle = np.radians(0.5)
+    r_est = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    r_gt = np.eye(3) * (1 + 2e-4)
+    error = rotation_errors_deg(r_gt[None], r_est[None])[0]
+    assert abs(error - 0.5) < 1e-6
