@@ -149,7 +149,7 @@ def bench_extraction(names, device, repeats):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[10_000, 100_000, 1_000_000])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[10_000, 100_000, 1_000_000])
     parser.add_argument("--queries", type=int, default=5, help="timed queries per map size (median reported)")
     parser.add_argument("--keypoints", type=int, default=2048)
     parser.add_argument(
