@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..errors import InvalidViewError
-from ..gaussians import Gaussians, quaternion_to_matrix
+from ..gaussians import Gaussians
 
 TILE = 16
 """Tile edge in pixels (Inria's BLOCK_X = BLOCK_Y)."""
@@ -30,8 +30,8 @@ FOV_CLAMP = 1.3
 LOW_PASS = 0.3
 MAX_RADIUS = 2**31 - 1
 """Radii are clamped here (int32); a box that wide covers every tile of any image anyway."""
-PROJECTION_CHUNK = 1 << 19
-"""Gaussians projected per step (bounds the float64 temporaries to about 150 MB)."""
+PROJECTION_CHUNK = 1 << 15
+"""Gaussians projected per step (small float64 temporaries that stay in cache)."""
 
 
 @dataclass
@@ -51,19 +51,21 @@ class Projected:
     valid: torch.Tensor
 
     def tile_rects(self, width: int, height: int) -> torch.Tensor:
-        """(N,4) int64 tile boxes ``[x0, y0, x1, y1)`` of the radius squares (Inria's ``getRect``).
+        """(N,4) int64 tile boxes ``[x0, y0, x1, y1)`` of the radius squares (Inria's ``getRect``); empty
+        where invalid."""
+        rects = radius_tile_rects(self.means2d, self.radii.to(torch.float64), width, height)
+        return torch.where(self.valid[:, None], rects, rects[:, :2].repeat(1, 2))
 
-        Inria works in pixel coordinates with centres at integers (COLMAP's minus 0.5); empty where invalid.
-        """
-        grid = torch.tensor([tiles_x(width), tiles_y(height)], device=self.means2d.device)
-        centre = self.means2d - 0.5
-        radius = self.radii.to(torch.float64)[:, None]
-        low = torch.floor((centre - radius) / TILE).clamp(min=0).to(torch.int64)
-        high = torch.floor((centre + radius + TILE - 1) / TILE).clamp(min=0).to(torch.int64)
-        low = torch.minimum(low, grid)
-        high = torch.minimum(high, grid)
-        high = torch.where(self.valid[:, None], high, low)
-        return torch.cat([low, high], dim=1)
+
+def radius_tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """(N,4) int64 ``[x0, y0, x1, y1)`` tiles touched by the squares of half-width ``radii`` (float64) around
+    ``means2d``, as Inria's ``getRect`` (which works with pixel centres at integers: COLMAP's minus 0.5)."""
+    grid = torch.tensor([tiles_x(width), tiles_y(height)], dtype=torch.float64, device=means2d.device)
+    centre = means2d - 0.5
+    radius = radii[:, None]
+    low = torch.minimum(torch.floor((centre - radius) / TILE).clamp(min=0), grid)
+    high = torch.minimum(torch.floor((centre + radius + TILE - 1) / TILE).clamp(min=0), grid)
+    return torch.cat([low, high], dim=1).nan_to_num(0.0).to(torch.int64)
 
 
 def tiles_x(width: int) -> int:
@@ -116,51 +118,118 @@ def project(gaussians: Gaussians, K, cam_from_world, width: int, height: int) ->
     device = gaussians.device
     fx, fy, cx, cy, R, t = camera_tensors(K, cam_from_world, width, height, device)
     n = len(gaussians)
-    means2d = torch.zeros(n, 2, dtype=torch.float64, device=device)
-    depths = torch.zeros(n, dtype=torch.float64, device=device)
-    conics = torch.zeros(n, 3, dtype=torch.float32, device=device)
-    radii = torch.zeros(n, dtype=torch.int32, device=device)
-    valid = torch.zeros(n, dtype=torch.bool, device=device)
-    limits = (FOV_CLAMP * cx / fx, FOV_CLAMP * (width - cx) / fx,
-              FOV_CLAMP * cy / fy, FOV_CLAMP * (height - cy) / fy)
+    projected = Projected(
+        means2d=torch.zeros(n, 2, dtype=torch.float64, device=device),
+        depths=torch.zeros(n, dtype=torch.float64, device=device),
+        conics=torch.zeros(n, 3, dtype=torch.float32, device=device),
+        radii=torch.zeros(n, dtype=torch.int32, device=device),
+        valid=torch.zeros(n, dtype=torch.bool, device=device),
+    )
+    view = _View(
+        R=R, t=t, width=width, height=height,
+        focal=torch.tensor([fx, fy], dtype=torch.float64, device=device),
+        principal=torch.tensor([cx, cy], dtype=torch.float64, device=device),
+        # Jacobian clamp of x/z and y/z: 1.3x the field of view on each side of the principal point.
+        low=torch.tensor([-FOV_CLAMP * cx / fx, -FOV_CLAMP * cy / fy], dtype=torch.float64, device=device),
+        high=torch.tensor([FOV_CLAMP * (width - cx) / fx, FOV_CLAMP * (height - cy) / fy], dtype=torch.float64,
+                          device=device),
+    )
     for start in range(0, n, PROJECTION_CHUNK):
         rows = slice(start, min(n, start + PROJECTION_CHUNK))
-        part = _project_chunk(gaussians[rows], fx, fy, cx, cy, R, t, limits)
-        means2d[rows], depths[rows], conics[rows], radii[rows], valid[rows] = part
-    projected = Projected(means2d, depths, conics, radii, valid)
-    rects = projected.tile_rects(width, height)
-    on_tiles = (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
-    projected.valid &= on_tiles
-    projected.radii[~projected.valid] = 0
+        _project_chunk(gaussians.means[rows], gaussians.quats[rows], gaussians.log_scales[rows], view,
+                       projected, start)
     return projected
 
 
-def _project_chunk(gaussians: Gaussians, fx, fy, cx, cy, R, t, limits):
-    p = gaussians.means.to(torch.float64) @ R.T + t
-    x, y, z = p.unbind(1)
+@dataclass
+class _View:
+    R: torch.Tensor
+    t: torch.Tensor
+    width: int
+    height: int
+    focal: torch.Tensor
+    principal: torch.Tensor
+    low: torch.Tensor
+    high: torch.Tensor
+
+
+def _quaternion_map() -> tuple[torch.Tensor, torch.Tensor]:
+    """(16, 9) map and (9,) offset with ``R.flatten() = offset + (q q^T / |q|^2).flatten() @ map`` for
+    quaternions q = (w, x, y, z): the rotation matrix as one matrix product."""
+    w, x, y, z = range(4)
+    entries = [  # (row-major entry of R, constant, [(coefficient, i, j) of q_i q_j])
+        (1, [(-2, y, y), (-2, z, z)]), (0, [(2, x, y), (-2, w, z)]), (0, [(2, x, z), (2, w, y)]),
+        (0, [(2, x, y), (2, w, z)]), (1, [(-2, x, x), (-2, z, z)]), (0, [(2, y, z), (-2, w, x)]),
+        (0, [(2, x, z), (-2, w, y)]), (0, [(2, y, z), (2, w, x)]), (1, [(-2, x, x), (-2, y, y)]),
+    ]
+    mapping = torch.zeros(16, 9, dtype=torch.float64)
+    offset = torch.zeros(9, dtype=torch.float64)
+    for k, (constant, terms) in enumerate(entries):
+        offset[k] = constant
+        for coefficient, i, j in terms:
+            mapping[4 * i + j, k] += coefficient
+    return mapping, offset
+
+
+_QUAT_MAP, _QUAT_OFFSET = _quaternion_map()
+
+
+def _project_chunk(means, quats, log_scales, view: _View, out: Projected, start: int) -> None:
+    """Project rows ``start ..`` into ``out``; the covariance only for Gaussians whose radius bound reaches a
+    tile (``lambda_max <= a + c + 0.32 <= ||J||_F^2 max_scale^2 + 0.92``)."""
+    p = torch.addmm(view.t, means.to(torch.float64), view.R.T)
+    z = p[:, 2]
     in_front = z > NEAR_PLANE
-    z_safe = torch.where(in_front, z, torch.ones_like(z))
-    means2d = torch.stack([fx * x / z_safe + cx, fy * y / z_safe + cy], dim=1)
-    # Jacobian at the centre, its direction clamped to 1.3x the field of view (as Inria).
-    tx = (x / z_safe).clamp(-limits[0], limits[1]) * z_safe
-    ty = (y / z_safe).clamp(-limits[2], limits[3]) * z_safe
-    row0 = (fx / z_safe)[:, None] * R[0] - (fx * tx / z_safe**2)[:, None] * R[2]
-    row1 = (fy / z_safe)[:, None] * R[1] - (fy * ty / z_safe**2)[:, None] * R[2]
-    jacobian_world = torch.stack([row0, row1], dim=1)  # (n, 2, 3): J R, world -> pixel
-    scaled_axes = quaternion_to_matrix(gaussians.quats.to(torch.float64)) * torch.exp(
-        gaussians.log_scales.to(torch.float64)
-    )[:, None, :]
-    A = jacobian_world @ scaled_axes  # cov2d = A A^T
-    a = (A[:, 0] * A[:, 0]).sum(1) + LOW_PASS
-    b = (A[:, 0] * A[:, 1]).sum(1)
-    c = (A[:, 1] * A[:, 1]).sum(1) + LOW_PASS
+    inv_z = torch.where(in_front, z, 1.0).reciprocal()
+    xy = p[:, :2] * inv_z[:, None]
+    means2d = torch.addcmul(view.principal, xy, view.focal)
+    clamped = torch.clamp(xy, min=view.low, max=view.high)
+    scale = view.focal * inv_z[:, None]  # f / z
+    jacobian_norm2 = (scale * scale * (1.0 + clamped * clamped)).sum(1)
+    max_scale = torch.exp(2.0 * log_scales.max(1).values.to(torch.float64))
+    bound = 3.0 * torch.sqrt(jacobian_norm2 * max_scale + 0.92) + 1.0
+    rects = radius_tile_rects(means2d, bound, view.width, view.height)
+    maybe = in_front & (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
+    rows = torch.nonzero(maybe).squeeze(1)
+    end = start + means.shape[0]
+    out.means2d[start:end] = means2d
+    if rows.numel() == 0:
+        return
+    means2d = means2d[rows]
+    # Structure of arrays from here: one contiguous (m,) vector per matrix entry (fast small-vector ops).
+    # J R: row i = (f_i / z) (R_i - clamp(xy_i / z) R_2), the Jacobian at the clamped direction.
+    R = view.R.tolist()
+    scale, clamped = scale[rows].T.contiguous(), clamped[rows].T.contiguous()
+    jacobian = [[torch.add(scale[i] * R[i][k], scale[i] * clamped[i], alpha=-R[2][k]) for k in range(3)]
+                for i in range(2)]
+    q = quats[rows].to(torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
+    rotation = torch.addmm(_QUAT_OFFSET.to(q.device), qq, _QUAT_MAP.to(q.device)).T.contiguous()  # (9, m)
+    scales = torch.exp(log_scales[rows].to(torch.float64)).T.contiguous()
+    # A = J R Rg S (2 x 3), cov2d = A A^T.
+    A = []
+    for i in range(2):
+        row = []
+        for k in range(3):
+            entry = jacobian[i][0] * rotation[k]
+            entry.addcmul_(jacobian[i][1], rotation[3 + k]).addcmul_(jacobian[i][2], rotation[6 + k])
+            row.append(entry.mul_(scales[k]))
+        A.append(row)
+    a = (A[0][0] * A[0][0]).addcmul_(A[0][1], A[0][1]).addcmul_(A[0][2], A[0][2]).add_(LOW_PASS)
+    b = (A[0][0] * A[1][0]).addcmul_(A[0][1], A[1][1]).addcmul_(A[0][2], A[1][2])
+    c = (A[1][0] * A[1][0]).addcmul_(A[1][1], A[1][1]).addcmul_(A[1][2], A[1][2]).add_(LOW_PASS)
     det = a * c - b * b
-    ok = in_front & (det != 0) & torch.isfinite(det) & torch.isfinite(means2d).all(1)
-    det_safe = torch.where(ok, det, torch.ones_like(det))
-    conics = torch.stack([c / det_safe, -b / det_safe, a / det_safe], dim=1)
     mid = 0.5 * (a + c)
     lambda_max = mid + torch.sqrt(torch.clamp(mid * mid - det, min=0.1))
-    radius = torch.ceil(3.0 * torch.sqrt(torch.where(ok, lambda_max, torch.zeros_like(lambda_max))))
-    ok &= torch.isfinite(conics).all(1) & torch.isfinite(radius)
-    radius = torch.where(ok, radius, torch.zeros_like(radius)).clamp(max=MAX_RADIUS)
-    return means2d, torch.where(ok, z, 0.0), conics.to(torch.float32), radius.to(torch.int32), ok
+    radius = torch.ceil(3.0 * torch.sqrt(lambda_max))
+    ok = (det != 0) & torch.isfinite(det + radius + means2d.sum(1))
+    inv_det = torch.where(ok, det, 1.0).reciprocal()
+    radius = torch.where(ok, radius, 0.0).clamp(max=MAX_RADIUS)
+    rects = radius_tile_rects(means2d, radius, view.width, view.height)
+    ok &= (rects[:, 2] > rects[:, 0]) & (rects[:, 3] > rects[:, 1])
+    index = rows + start
+    out.depths[index] = torch.where(ok, z[rows], 0.0)
+    out.conics[index] = torch.stack([c * inv_det, -b * inv_det, a * inv_det], dim=1).to(torch.float32)
+    out.radii[index] = torch.where(ok, radius, 0.0).to(torch.int32)
+    out.valid[index] = ok

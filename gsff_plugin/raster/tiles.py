@@ -16,11 +16,12 @@ from dataclasses import dataclass
 
 import torch
 
-from .projection import TILE, Projected
+from .projection import PROJECTION_CHUNK, TILE, Projected, radius_tile_rects
 
 ALPHA_MIN = 1.0 / 255.0
 SUPPORT_MARGIN = 1e-3
 """Relative widening of the alpha >= 1/255 box, far above float32 rounding of the exponent."""
+BOX_CHUNK = PROJECTION_CHUNK
 
 
 @dataclass
@@ -44,21 +45,23 @@ def build_tile_lists(projected: Projected, opacities: torch.Tensor, width: int, 
         raise ValueError(f"block = {block}: must divide the tile size {TILE}")
     device = projected.means2d.device
     grid_x, grid_y = -(-width // block), -(-height // block)
-    rects = projected.tile_rects(width, height)
-    box_pairs = int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum())
-    # Inria's tile box (in blocks) cut to the blocks of the pixels where alpha >= 1/255 is possible.
-    support = _support_pixels(projected, opacities, width, height)
-    scale = TILE // block
-    low = torch.maximum(rects[:, :2] * scale, support[:, :2] // block)
-    high = torch.minimum(rects[:, 2:] * scale, support[:, 2:] // block + 1)
-    high = torch.minimum(high, torch.tensor([grid_x, grid_y], device=device))
-    size = (high - low).clamp(min=0)
-    counts = size[:, 0] * size[:, 1]
-    candidates = torch.nonzero(counts > 0).squeeze(1)
-    candidates = candidates[torch.sort(projected.depths[candidates], stable=True).indices]
-    boxes = torch.cat([low[candidates], size[candidates, :1]], dim=1).to(torch.int32)  # x0, y0, width
-    blocks, rows = _expand_pairs(boxes, counts[candidates], grid_x, budget)
-    ids = candidates[rows]  # rows ascend: a cheap gather before the random one
+    valid = torch.nonzero(projected.valid).squeeze(1)
+    box_pairs, boxes = 0, []
+    for rows in torch.split(valid, BOX_CHUNK):
+        rects = radius_tile_rects(projected.means2d[rows], projected.radii[rows].to(torch.float64), width, height)
+        box_pairs += int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum())
+        # Inria's tile box (in blocks) cut to the blocks of the pixels where alpha >= 1/255 is possible.
+        support = _support_pixels(projected.means2d[rows], projected.conics[rows], opacities[rows], width, height)
+        low = torch.maximum(rects[:, :2] * (TILE // block), support[:, :2] // block)
+        high = torch.minimum(rects[:, 2:] * (TILE // block), support[:, 2:] // block + 1)
+        high = torch.minimum(high, torch.tensor([grid_x, grid_y], device=device))
+        boxes.append(torch.cat([low, (high - low).clamp(min=0)], dim=1).to(torch.int32))  # x0, y0, w, h
+    boxes = torch.cat(boxes) if boxes else torch.zeros(0, 4, dtype=torch.int32, device=device)
+    counts = boxes[:, 2].to(torch.int64) * boxes[:, 3]
+    keep = torch.nonzero(counts > 0).squeeze(1)
+    keep = keep[torch.sort(projected.depths[valid[keep]], stable=True).indices]
+    blocks, rows = _expand_pairs(boxes[keep, :3], counts[keep], grid_x, budget)
+    ids = valid[keep][rows]  # rows ascend: a cheap gather before the random one
     del rows
     ids = ids[torch.sort(blocks, stable=True).indices]
     offsets = torch.zeros(grid_x * grid_y + 1, dtype=torch.int64, device=device)
@@ -109,26 +112,26 @@ def _expand_pairs(boxes: torch.Tensor, counts: torch.Tensor, grid_x: int,
     return torch.cat(blocks), torch.cat(rows)
 
 
-def _support_pixels(projected: Projected, opacities: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """(N, 4) int64 inclusive pixel box ``[x0, y0, x1, y1]`` of the pixel centres where alpha >= 1/255 is
-    possible, clipped to the image; empty (x1 < x0) where there are none.
+def _support_pixels(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor, width: int,
+                    height: int) -> torch.Tensor:
+    """(n, 4) int64 inclusive pixel box ``[x0, y0, x1, y1]`` of the pixel centres where alpha >= 1/255 is
+    possible for valid projected Gaussians, clipped to the image; empty (x1 < x0) where there are none.
 
     That region is the ellipse ``d^T conic d <= 2 ln(255 opacity)``; its axis-aligned half-widths are
     ``sqrt(2 ln(255 opacity) cov_xx)`` and ``sqrt(... cov_yy)`` with cov = conic^-1.
     """
-    conic = projected.conics.to(torch.float64)
-    a, b, c = conic.unbind(1)
+    a, b, c = conics.to(torch.float64).unbind(1)
     det = a * c - b * b
     level = 2.0 * torch.log(255.0 * opacities.to(torch.float64).clamp(min=1e-30))
-    usable = projected.valid & (level >= 0) & (det > 0)
+    usable = (level >= 0) & (det > 0)
     level = level.clamp(min=0) * (1 + SUPPORT_MARGIN) + SUPPORT_MARGIN
-    det = torch.where(usable, det, torch.ones_like(det))
+    det = torch.where(usable, det, 1.0)
     half = torch.stack([torch.sqrt(level * c / det), torch.sqrt(level * a / det)], dim=1)
     # Pixels whose centre x + 0.5 lies in [mx - hx, mx + hx].
-    low = torch.ceil(projected.means2d - half - 0.5).clamp(min=0)
-    high = torch.floor(projected.means2d + half - 0.5)
-    high = torch.minimum(high, torch.tensor([width - 1.0, height - 1.0], dtype=torch.float64, device=low.device))
+    size = torch.tensor([width - 1.0, height - 1.0], dtype=torch.float64, device=means2d.device)
+    low = torch.ceil(means2d - half - 0.5).clamp(min=0)
+    high = torch.minimum(torch.floor(means2d + half - 0.5), size)
     empty = ~usable | (low > high).any(1)
-    low = torch.where(empty[:, None], torch.zeros_like(low), low)
-    high = torch.where(empty[:, None], torch.full_like(high, -1.0), high)
+    low = torch.where(empty[:, None], 0.0, torch.minimum(low, size))
+    high = torch.where(empty[:, None], -1.0, high.clamp(min=-1.0))
     return torch.cat([low, high], dim=1).to(torch.int64)
