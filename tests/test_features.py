@@ -161,3 +161,15 @@ def test_mutual_matches_of_a_real_pair_agree_with_the_known_poses(name):
     x2 = second.points[matches.map_idx].double().numpy()
     distances = symmetric_epipolar_distance(fundamental(images[PAIR[0]], images[PAIR[1]], K), x1, x2)
     assert np.median(distances) < 2.0
+
+
+@needs_snowmiku
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("name", ["aliked-n16", "disk"])
+def test_cuda_descriptors_agree_with_the_cpu_ones(name):
+    image = load_image(PAIR[0])
+    cpu = get_extractor(name, "cpu").detect(image, num_keypoints=256)
+    cuda = get_extractor(name, "cuda").describe(image.cuda(), cpu.points.cuda())
+    assert cuda.is_cuda
+    torch.testing.assert_close(cuda.cpu(), cpu.descriptors, atol=2e-3, rtol=0)
