@@ -16,9 +16,7 @@ from gsff_plugin.features import DEFAULT_EXTRACTOR, available_extractors, get_ex
 from gsff_plugin.matching import match_descriptors
 
 SNOWMIKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "snowmiku_colmap"
-needs_snowmiku = pytest.mark.skipif(
-    not SNOWMIKU.is_dir(), reason="../shared/data/real/snowmiku_colmap is absent"
-)
+needs_snowmiku = pytest.mark.skipif(not SNOWMIKU.is_dir(), reason="../shared/data/real/snowmiku_colmap is absent")
 PAIR = ("20240212_003919.jpg", "20240212_003920.jpg")
 SIZE = (320, 240)
 SHIPPED = ["aliked-n16", "aliked-n32", "aliked-t16", "disk"]
@@ -101,10 +99,9 @@ def test_describe_at_detected_points_reproduces_detect(name):
     assert bool((keypoints.scores[:-1] >= keypoints.scores[1:]).all())
     points = keypoints.points
     assert bool((points >= 0).all() and (points[:, 0] <= SIZE[0]).all() and (points[:, 1] <= SIZE[1]).all())
-    described = extractor.describe(image, points)
+    described, shifted = extractor.describe(image, torch.cat([points, points - 0.5])).split(512)
     torch.testing.assert_close(described, keypoints.descriptors, atol=1e-5, rtol=0)
     torch.testing.assert_close(described.norm(dim=1), torch.ones(512), atol=1e-5, rtol=0)
-    shifted = extractor.describe(image, points - 0.5)
     assert float((shifted - keypoints.descriptors).abs().max()) > 0.03
 
 
@@ -115,13 +112,13 @@ def test_disk_describe_interpolates_between_pixel_centres():
     image = load_image(PAIR[0])
     rng = np.random.default_rng(0)
     pixels = torch.from_numpy(rng.integers(2, 200, size=(50, 2))).float()
-    left = extractor.describe(image, pixels + 0.5)
-    right = extractor.describe(image, pixels + torch.tensor([1.5, 0.5]))
-    middle = extractor.describe(image, pixels + torch.tensor([1.0, 0.5]))
+    offsets = torch.tensor([[0.5, 0.5], [1.5, 0.5], [1.0, 0.5]])
+    # Outside the centres' range a point takes the border pixel's descriptor: the last two points.
+    points = torch.cat([(pixels[None] + offsets[:, None]).reshape(-1, 2), torch.tensor([[-3.0, 0.1], [0.5, 0.5]])])
+    described = extractor.describe(image, points)
+    left, right, middle = described[:150].split(50)
     torch.testing.assert_close(middle, F.normalize(left + right, dim=1), atol=1e-5, rtol=0)
-    # Outside the centres' range a point takes the border pixel's descriptor.
-    corner = extractor.describe(image, torch.tensor([[-3.0, 0.1], [0.5, 0.5]]))
-    torch.testing.assert_close(corner[0], corner[1], atol=1e-6, rtol=0)
+    torch.testing.assert_close(described[150], described[151], atol=1e-6, rtol=0)
 
 
 def fundamental(first: pycolmap.Image, second: pycolmap.Image, K: np.ndarray) -> np.ndarray:
