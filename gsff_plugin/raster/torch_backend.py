@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .projection import TILE
 from .tiles import ALPHA_MIN, TileLists
 
 ALPHA_MAX = 0.99
@@ -89,19 +90,26 @@ def composite(lists: TileLists, means2d: torch.Tensor, conics: torch.Tensor, opa
     return Composite(compositor.transmittance, compositor.color, compositor.best, elements)
 
 
+def gaussian_table(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor) -> torch.Tensor:
+    """(N, 8) float32 rows ``-0.5 a, -b, -0.5 c, opacity, x_high, x_low, y_high, y_low``: one row gather per
+    list entry. The centre is split into float32 high + low parts; ``high - tile corner`` is exact in
+    float32, so the offset from the corner keeps float64-like precision."""
+    high = means2d.to(torch.float32)
+    low = (means2d - high.to(torch.float64)).to(torch.float32)
+    return torch.stack([-0.5 * conics[:, 0], -conics[:, 1], -0.5 * conics[:, 2], opacities.to(torch.float32),
+                        high[:, 0], low[:, 0], high[:, 1], low[:, 1]], 1).contiguous()
+
+
 class _Compositor:
     """Per-pixel state (pixel-major ``(block^2, num_blocks)``) and the per-Gaussian tables of one view."""
 
     def __init__(self, lists, means2d, conics, opacities, pixels, tau, colors):
         device = means2d.device
         self.lists, self.pixels, self.tau, self.colors = lists, pixels, tau, colors
-        # One row gather per entry: -0.5 a, -b, -0.5 c, opacity, and the centre as float32 high + low parts
-        # (hi - block corner is exact in float32, so the offset keeps float64-like precision).
-        high = means2d.to(torch.float32)
-        low = (means2d - high.to(torch.float64)).to(torch.float32)
-        self.params = torch.stack([-0.5 * conics[:, 0], -conics[:, 1], -0.5 * conics[:, 2],
-                                   opacities.to(torch.float32), high[:, 0], low[:, 0], high[:, 1], low[:, 1]], 1)
+        self.params = gaussian_table(means2d, conics, opacities)
         self.centres = torch.arange(lists.block, device=device, dtype=torch.float32) + 0.5
+        self.corners = (lists.origins - lists.origins % TILE).to(torch.float32)  # of the 16x16 tiles
+        self.in_tile = (lists.origins % TILE).to(torch.float32)
         self.transmittance = torch.ones(pixels.shape, dtype=torch.float32, device=device)
         self.alive = pixels >= 0
         self.track_stop = colors is not None or tau is None or tau < UNTRACKED_STOP_TAU
@@ -121,11 +129,12 @@ class _Compositor:
         ids = self.lists.ids[torch.where(inside, position, 0)].reshape(-1)  # (n * C,)
         qa, qb, qc, opacity, high_x, low_x, high_y, low_y = self.params.index_select(0, ids).T.view(8, n, chunk)
         opacity = opacity * inside
-        origin = self.lists.origins[:, blocks].to(torch.float32)
-        offset_x = (high_x - origin[0, :, None]) + low_x
-        offset_y = (high_y - origin[1, :, None]) + low_y
-        dx = offset_x - self.centres[:, None, None]  # (B, n, C): lx
-        dy = offset_y - self.centres[:, None, None]  # (B, n, C): ly
+        # Offsets from the 16x16 tile corner, then pixel centres inside the tile (as the Triton kernel).
+        corner, in_tile = self.corners[:, blocks], self.in_tile[:, blocks]
+        offset_x = (high_x - corner[0, :, None]) + low_x
+        offset_y = (high_y - corner[1, :, None]) + low_y
+        dx = offset_x - (in_tile[0, None, :] + self.centres[:, None])[..., None]  # (B, n, C): lx
+        dy = offset_y - (in_tile[1, None, :] + self.centres[:, None])[..., None]  # (B, n, C): ly
         across = qa * dx * dx
         down = qc * dy * dy
         power = down[:, None] + across[None, :]  # (B, B, n, C): ly, lx
