@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,18 @@ from raster_oracle import oracle_project, oracle_rasterize
 from gsff_plugin.errors import InvalidConfigError, InvalidViewError
 from gsff_plugin.gaussians import Gaussians, matrix_to_quaternion
 from gsff_plugin.raster import project, render, view_max_weights
+from gsff_plugin.raster import weights as raster_weights
+from gsff_plugin.raster.render import sh_colors
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: on a shared 2-core machine OpenMP waits make two threads far slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
 
 WIDTH, HEIGHT = 40, 30
 K = np.array([[38.0, 0.0, 19.3], [0.0, 41.0, 15.6], [0.0, 0.0, 1.0]])  # off-centre principal point
@@ -274,3 +288,77 @@ def test_torch_pose_and_intrinsics_give_the_same_hits():
     a = view_max_weights(gaussians, K, POSE, WIDTH, HEIGHT)
     b = view_max_weights(gaussians, torch.tensor(K), torch.tensor(POSE), WIDTH, HEIGHT)
     assert torch.equal(a.gaussian_ids, b.gaussian_ids) and torch.equal(a.pixels, b.pixels)
+
+
+@pytest.mark.parametrize("block", [1, 2, 8, 16])
+def test_every_block_size_matches_oracle(monkeypatch, block):
+    """Block lists are Inria's tile lists split by block: any block size gives the oracle's hits."""
+    monkeypatch.setattr(raster_weights, "TORCH_BLOCK", block)
+    check_against_oracle(random_scene(1500, seed=31), budget=SMALL_BUDGET)
+    check_against_oracle(surface_scene(35, seed=32, layers=2))
+
+
+def test_sh_colours_closed_form():
+    """Degree-1 SH along the axes: colour = 0.5 + C0 dc + C1 (-y s1 + z s2 - x s3), clamped to [0, 1]."""
+    sh = torch.zeros(3, 4, 3)
+    sh[:, 0] = 0.3
+    sh[:, 1, 0], sh[:, 2, 1], sh[:, 3, 2] = 0.4, -0.5, 0.6
+    directions = torch.tensor([[1.0, 0, 0], [0, 2.0, 0], [0, 0, -3.0]], dtype=torch.float64)
+    colors = sh_colors(sh, directions, 1)
+    c0, c1 = 0.28209479177387814, 0.4886025119029199
+    base = 0.5 + c0 * 0.3
+    expected = torch.tensor([[base, base, base - c1 * 0.6], [base - c1 * 0.4, base, base],
+                             [base, base + c1 * 0.5, base]])
+    torch.testing.assert_close(colors, expected.float(), rtol=0, atol=1e-6)
+    assert torch.equal(sh_colors(sh[:, :1], directions, 0), torch.full((3, 3), base, dtype=torch.float32))
+
+
+def test_render_with_sh_uses_the_view_direction():
+    """A degree-1 term that only shows when seen from +x: two views of the same Gaussian differ as predicted."""
+    gaussians = make([[0.0, 0.0, 0.0]], [[np.log(5.0)] * 3], [[1.0, 0, 0, 0]], [12.0])
+    gaussians.sh = torch.zeros(1, 4, 3)
+    gaussians.sh[0, 3, 0] = -0.8  # red gets -C1 * x * (-0.8): brighter seen along +x (camera on -x)
+    from_left = look_at(np.array([-4.0, 0.0, 0.0]), np.zeros(3))
+    from_front = look_at(np.array([0.0, 0.0, -4.0]), np.zeros(3))
+    red_left = render(gaussians, K, from_left, WIDTH, HEIGHT, sh_degree=1)[0][0, 15, 19].item()
+    red_front = render(gaussians, K, from_front, WIDTH, HEIGHT, sh_degree=1)[0][0, 15, 19].item()
+    assert red_front == pytest.approx(0.99 * 0.5, abs=1e-6)
+    assert red_left == pytest.approx(0.99 * (0.5 + 0.4886025119029199 * 0.8), abs=1e-6)
+
+
+SNOWMIKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "snowmiku_colmap"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not SNOWMIKU.is_dir(), reason="real data ../shared/data/real/snowmiku_colmap is absent")
+def test_real_3dgs_renders_its_held_out_photos():
+    """A photometrically fitted 3DGS (fitted at 320x240) against 4 held-out photos at 320x240: the rendering
+    matches (PSNR > 16 dB, about 18 measured), and half-pixel shifts of the principal point or a 2 degree
+    turn of the pose all match worse: the pixel convention and pose direction are right."""
+    import cv2
+    import pycolmap
+    from gsff_plugin.adapters.ply import read_ply
+
+    gaussians = read_ply(SNOWMIKU / "gaussians_fit.ply")
+    model = pycolmap.Reconstruction(str(SNOWMIKU / "sparse"))
+    held_out = sorted(model.images.values(), key=lambda image: image.name)[::8][:4]
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.deg2rad(2.0), 0.0]))[0]
+    variants = {"true": (0.0, np.eye(4)), "+0.5 px": (0.5, np.eye(4)), "-0.5 px": (-0.5, np.eye(4)),
+                "turned": (0.0, turn)}
+    psnr = {name: [] for name in variants}
+    for image in held_out:
+        camera = model.cameras[image.camera_id]
+        K_small = np.diag([0.5, 0.5, 1.0]) @ camera.calibration_matrix()
+        pose = np.eye(4)
+        pose[:3] = image.cam_from_world().matrix()
+        photo = cv2.imread(str(SNOWMIKU / "images" / image.name))[:, :, ::-1].astype(np.float32) / 255.0
+        photo = cv2.resize(photo, (camera.width // 2, camera.height // 2), interpolation=cv2.INTER_AREA)
+        for name, (shift, change) in variants.items():
+            K_view = K_small + np.array([[0, 0, shift], [0, 0, shift], [0, 0, 0]])
+            rgb, _ = render(gaussians, K_view, change @ pose, camera.width // 2, camera.height // 2)
+            psnr[name].append(-10 * np.log10(np.mean((rgb.permute(1, 2, 0).numpy() - photo) ** 2)))
+    mean = {name: float(np.mean(values)) for name, values in psnr.items()}
+    assert mean["true"] > 16.0, mean
+    assert mean["true"] > max(mean["+0.5 px"], mean["-0.5 px"]) + 0.03, mean
+    assert mean["true"] > mean["turned"] + 1.0, mean
