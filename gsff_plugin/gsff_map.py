@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from .errors import MapFormatError
+from .matching import MapDescriptors, prepare_map
 from .views import View
 
 DESCRIPTOR_BYTES_ON_DISK = 2
@@ -197,12 +198,13 @@ class GSFFMap:
         """MB (10^6 bytes) of what localization needs, as stored: xyz float64 + descriptors float16."""
         return (self.xyz.nbytes + len(self) * self.descriptor_dim * DESCRIPTOR_BYTES_ON_DISK) / 1e6
 
-    def descriptors_on(self, device: str | torch.device = "cpu") -> torch.Tensor:
-        """(M,D) float32 descriptor tensor on ``device`` (cached per device; shares memory on CPU)."""
+    def descriptors_on(self, device: str | torch.device = "cpu") -> MapDescriptors:
+        """The descriptors prepared for matching on ``device`` (``matching.prepare_map``), cached per device:
+        many queries against one map pay the preparation once."""
         key = str(torch.device(device))
         cache = self._descriptor_cache
         if key not in cache:
-            cache[key] = torch.from_numpy(self.descriptors).to(device)
+            cache[key] = prepare_map(torch.from_numpy(self.descriptors).to(device))
         return cache[key]
 
     @classmethod

@@ -355,8 +355,9 @@ def test_map_defaults_size_and_descriptor_tensor():
     np.testing.assert_array_equal(gsff_map.point_ids, np.arange(1, 8))
     np.testing.assert_array_equal(gsff_map.parent_ids, -np.ones(7))
     assert gsff_map.size_mb() == pytest.approx((7 * 3 * 8 + 7 * 128 * 2) / 1e6)
-    tensor = gsff_map.descriptors_on("cpu")
-    assert tensor.dtype == torch.float32 and tensor is gsff_map.descriptors_on("cpu")
+    prepared = gsff_map.descriptors_on("cpu")
+    tensor = prepared.descriptors
+    assert tensor.dtype == torch.float32 and prepared is gsff_map.descriptors_on("cpu")
     torch.testing.assert_close(tensor, descriptors)
 
 

@@ -21,14 +21,17 @@ def test_editable_install_maps_subpackages():
 @pytest.mark.slow
 def test_wheel_holds_subpackages_and_imports_from_a_normal_install(tmp_path):
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
+         str(ROOT)],
         check=True,
     )
     (wheel,) = tmp_path.glob("gsff_plugin-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("gsff_plugin/__init__.py", "gsff_plugin/adapters/__init__.py", "gsff_plugin/eval/__init__.py",
-                   "gsff_plugin/cli/__init__.py"):
-        assert module in names
+    # Every module of the source tree is in the wheel, under its installed name.
+    for folder, installed in (("gsff_plugin", "gsff_plugin"), ("adapters", "gsff_plugin/adapters"),
+                              ("eval", "gsff_plugin/eval")):
+        for module in (ROOT / folder).rglob("*.py"):
+            assert f"{installed}/{module.relative_to(ROOT / folder).as_posix()}" in names
     assert not any(name.startswith(("adapters/", "eval/", "tests/")) for name in names)
 
     target = tmp_path / "site"
