@@ -20,8 +20,8 @@ from .projection import project
 from .tiles import build_tile_lists, tile_pixels
 from .torch_backend import composite, unpack_keys
 
-DEFAULT_BUDGET = 1 << 22
-"""Gaussian-pixel elements per compositing step (about 16 MB per float32 temporary)."""
+DEFAULT_BUDGET = 1 << 20
+"""Gaussian-pixel elements per compositing step (4 MB per float32 temporary)."""
 TORCH_BLOCK = 4
 """Block edge (pixels) of the torch backend's lists: short lists where Gaussians are a few pixels wide."""
 BACKENDS = ("auto", "torch", "triton")
