@@ -106,22 +106,33 @@ class Gaussians:
                     f"{source}: field '{name}' has shape {tuple(value.shape)}, expected {shape} "
                     f"(all fields need the {n} rows of 'means')"
                 )
-        if self.sh.ndim != 3 or self.sh.shape[0] != n or self.sh.shape[2] != 3 or self.sh.shape[1] not in VALID_SH_SIZES:
+        if (
+            self.sh.ndim != 3
+            or self.sh.shape[0] != n
+            or self.sh.shape[2] != 3
+            or self.sh.shape[1] not in VALID_SH_SIZES
+        ):
             raise InvalidGaussiansError(
-                f"{source}: field 'sh' has shape {tuple(self.sh.shape)}, expected ({n}, K, 3) with K in {VALID_SH_SIZES}"
+                f"{source}: field 'sh' has shape {tuple(self.sh.shape)}, "
+                f"expected ({n}, K, 3) with K in {VALID_SH_SIZES}"
             )
         for f in fields(self):
             value = getattr(self, f.name)
             if not value.is_floating_point():
-                raise InvalidGaussiansError(f"{source}: field '{f.name}' has dtype {value.dtype}, expected floating point")
+                raise InvalidGaussiansError(
+                    f"{source}: field '{f.name}' has dtype {value.dtype}, expected floating point"
+                )
             bad_rows = ~torch.isfinite(value.reshape(n, -1)).all(dim=1)
             if bool(bad_rows.any()):
                 raise InvalidGaussiansError(
-                    f"{source}: field '{f.name}' has non-finite values (NaN or inf) in {int(bad_rows.sum())} of {n} rows"
+                    f"{source}: field '{f.name}' has non-finite values (NaN or inf) "
+                    f"in {int(bad_rows.sum())} of {n} rows"
                 )
         zero_quats = self.quats.norm(dim=1) == 0
         if bool(zero_quats.any()):
-            raise InvalidGaussiansError(f"{source}: field 'quats' has {int(zero_quats.sum())} zero quaternions of {n} rows")
+            raise InvalidGaussiansError(
+                f"{source}: field 'quats' has {int(zero_quats.sum())} zero quaternions of {n} rows"
+            )
         return self
 
 
@@ -131,9 +142,15 @@ def quaternion_to_matrix(quats: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
     ).reshape(q.shape[:-1] + (3, 3))
@@ -146,18 +163,48 @@ def matrix_to_quaternion(rotations: torch.Tensor) -> torch.Tensor:
     # Four candidate forms; take for each row the one with the largest, best-conditioned denominator.
     candidates = torch.stack(
         [
-            torch.stack([1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
-            torch.stack([m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                         m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
-            torch.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0],
-                         1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]], -1),
-            torch.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0],
-                         m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1),
+            torch.stack(
+                [1 + trace, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1
+            ),
+            torch.stack(
+                [
+                    m[..., 2, 1] - m[..., 1, 2],
+                    1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    m[..., 0, 2] + m[..., 2, 0],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 0, 2] - m[..., 2, 0],
+                    m[..., 0, 1] + m[..., 1, 0],
+                    1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+                    m[..., 1, 2] + m[..., 2, 1],
+                ],
+                -1,
+            ),
+            torch.stack(
+                [
+                    m[..., 1, 0] - m[..., 0, 1],
+                    m[..., 0, 2] + m[..., 2, 0],
+                    m[..., 1, 2] + m[..., 2, 1],
+                    1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+                ],
+                -1,
+            ),
         ],
         dim=-2,
     )
-    diag = torch.stack([1 + trace, 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
-                        1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]], -1)
+    diag = torch.stack(
+        [
+            1 + trace,
+            1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+            1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2],
+            1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2],
+        ],
+        -1,
+    )
     best = diag.argmax(dim=-1)
     q = torch.gather(candidates, -2, best[..., None, None].expand(*best.shape, 1, 4)).squeeze(-2)
     q = q / q.norm(dim=-1, keepdim=True)
