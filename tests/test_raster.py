@@ -236,8 +236,10 @@ def test_nan_rows_and_zero_quaternions_are_skipped_not_fatal():
     bad = torch.arange(0, 500, 7)
     keep = torch.ones(500, dtype=torch.bool)
     keep[bad] = False
-    broken.means[bad[::2]] = float("nan")
-    broken.quats[bad[1::2]] = 0.0
+    broken.means[bad[0::4]] = float("nan")
+    broken.quats[bad[1::4]] = 0.0
+    broken.opacity_logits[bad[2::4]] = float("nan")
+    broken.log_scales[bad[3::4]] = float("nan")
     hits = view_max_weights(broken, K, POSE, WIDTH, HEIGHT, backend="torch")
     expected = view_max_weights(gaussians[keep], K, POSE, WIDTH, HEIGHT, backend="torch")
     assert hits.gaussian_ids.tolist() == torch.nonzero(keep).squeeze(1)[expected.gaussian_ids].tolist()
