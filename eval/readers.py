@@ -32,7 +32,7 @@ from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError
 from gsff_plugin.gaussians import quaternion_to_matrix
 
-GT_FORMATS = ("colmap", "pgt", "cambridge")
+GT_FORMATS = ("colmap", "pgt", "cambridge", "hloc")
 QUATERNION_NORM_TOLERANCE = 1e-4
 CAMBRIDGE_HEADER_LINES = 3
 
@@ -209,11 +209,12 @@ def _is_pose_line(fields: list[str], num_fields: int) -> bool:
 
 
 def detect_gt_format(path: str | Path) -> str:
-    """``"colmap"``, ``"pgt"`` or ``"cambridge"`` from what ``path`` is and how its first lines look.
+    """``"colmap"``, ``"pgt"``, ``"cambridge"`` or ``"hloc"`` from what ``path`` is and how its first lines look.
 
     A folder with ``images.bin``/``images.txt`` is a COLMAP model; a file named ``dataset_*.txt``, or whose
     first line is not a pose line but whose 4th is (``name`` + 7 numbers), is Cambridge; 9-field lines
-    (``name`` + 7 numbers + focal) are 7Scenes pseudo-GT.
+    (``name`` + 7 numbers + focal) are 7Scenes pseudo-GT; 8-field pose lines from the first line on are poses in
+    hloc's results format (``gsff synth`` writes its ``queries_gt.txt`` so).
     """
     path = Path(path)
     if path.is_dir():
@@ -231,6 +232,8 @@ def detect_gt_format(path: str | Path) -> str:
     pose_lines = [fields for fields in lines if fields and not fields[0].startswith("#")]
     if pose_lines and _is_pose_line(pose_lines[0], len(PGT_LAYOUT.split())):
         return "pgt"
+    if pose_lines and pose_lines[0] == lines[0] and _is_pose_line(lines[0], len(RESULTS_LAYOUT.split())):
+        return "hloc"
     if (
         len(lines) > CAMBRIDGE_HEADER_LINES
         and not _is_pose_line(lines[0], len(CAMBRIDGE_LAYOUT.split()))
@@ -248,7 +251,7 @@ def read_gt(path: str | Path, gt_format: str = "auto") -> dict[str, np.ndarray]:
     """Ground-truth poses ``{name: (4,4) cam_from_world}`` from ``path`` in ``gt_format`` (or detected)."""
     if gt_format == "auto":
         gt_format = detect_gt_format(path)
-    readers = {"colmap": read_colmap, "pgt": read_pgt, "cambridge": read_cambridge}
+    readers = {"colmap": read_colmap, "pgt": read_pgt, "cambridge": read_cambridge, "hloc": read_results}
     if gt_format not in readers:
         raise InputFileError(f"unknown ground-truth format {gt_format!r}; use auto, {', '.join(GT_FORMATS)}")
     return readers[gt_format](path)

@@ -216,10 +216,22 @@ def test_ground_truth_format_errors(tmp_path):
         readers.detect_gt_format(tmp_path)
     with pytest.raises(InputFileError, match="no such file or folder"):
         readers.detect_gt_format(tmp_path / "absent")
-    results_like = write_lines(tmp_path / "poses.txt", ["a.png 1 0 0 0 1 2 3"])
+    unknown = write_lines(tmp_path / "poses.txt", ["a.png 1 0 0 0 1 2"])
     with pytest.raises(InputFileError, match="pass --gt-format"):
-        readers.read_gt(results_like)
+        readers.read_gt(unknown)
     with pytest.raises(InputFileError, match="unknown ground-truth format 'nvm'"):
-        readers.read_gt(results_like, "nvm")
+        readers.read_gt(unknown, "nvm")
     with pytest.raises(InputFileError, match="not a COLMAP model folder"):
         readers.read_gt(tmp_path, "colmap")
+
+
+def test_hloc_results_file_is_recognised_as_ground_truth(tmp_path):
+    """Poses in hloc's results format (as ``gsff synth`` writes queries_gt.txt) are ground truth too."""
+    path = tmp_path / "queries_gt.txt"
+    path.write_text("query/0000.png 0 1 0 0 1 2 3\nquery/0001.png 1 0 0 0 0 0 0\n")
+    assert readers.detect_gt_format(path) == "hloc"
+    poses = readers.read_gt(path)
+    # q = (0, 1, 0, 0) is a half turn about x: diag(1, -1, -1); t = (1, 2, 3).
+    np.testing.assert_allclose(poses["query/0000.png"][:3, :3], np.diag([1.0, -1.0, -1.0]), atol=1e-12)
+    np.testing.assert_allclose(poses["query/0000.png"][:3, 3], [1, 2, 3])
+    np.testing.assert_allclose(poses["query/0001.png"], np.eye(4))

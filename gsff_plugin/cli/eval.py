@@ -44,7 +44,7 @@ def register(subparsers) -> None:
     )
     parser.add_argument(
         "--gt-format",
-        choices=("auto", "colmap", "pgt", "cambridge"),
+        choices=("auto", "colmap", "pgt", "cambridge", "hloc"),
         default="auto",
         help="ground-truth format (default: recognised from the path)",
     )
