@@ -5,6 +5,12 @@ The method lives in this package and works on plain torch tensors; file formats 
 """
 
 import logging
+import os
+
+# OpenMP threads that spin while waiting make torch on a busy CPU several times slower (measured: one 1M-Gaussian
+# view 20 s with spinning threads, 2.6 s passive). Takes effect only if torch is not imported yet; a user's own
+# setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 
