@@ -38,9 +38,15 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    from pathlib import Path
+
     from .. import logger
     from ..adapters.synthetic_io import write_scene
+    from ..errors import OutputExistsError
     from ..synthetic import make_scene
+
+    if Path(args.out).exists() and not args.overwrite:
+        raise OutputExistsError(f"{args.out} already exists; choose another --out or pass --overwrite")
 
     logger.info("making the %r scene (seed %d) and rendering its views", args.preset, args.seed)
     scene = make_scene(

@@ -70,10 +70,14 @@ def pixel_rays(
     return origins, directions
 
 
-def depth_map(surfaces: list[Surface], K: torch.Tensor, pose: torch.Tensor, width: int, height: int) -> torch.Tensor:
-    """(H,W) float64 depth along the optical axis of the first surface at each pixel centre (inf: none)."""
-    origins, directions = pixel_rays(K, pose, width, height)
-    return raycast(surfaces, origins, directions)[0].reshape(height, width)
+def depth_map(
+    surfaces: list[Surface], K: torch.Tensor, pose: torch.Tensor, width: int, height: int, step: int = 1
+) -> torch.Tensor:
+    """Depth along the optical axis of the first surface at every ``step``-th pixel centre (inf: none), float64
+    (H,W) for step 1 (pixels ``step // 2 + k step`` otherwise)."""
+    origins, directions = pixel_rays(K, pose, width, height, step)
+    rows, cols = len(range(step // 2, height, step)), len(range(step // 2, width, step))
+    return raycast(surfaces, origins, directions)[0].reshape(rows, cols)
 
 
 def visible(
@@ -115,6 +119,18 @@ def is_free(layout: Layout, eyes: torch.Tensor, margin: float) -> torch.Tensor:
     return inside & ~blocked.any(dim=1)
 
 
+def push_out_of_obstacles(layout: Layout, eyes: torch.Tensor, margin: float) -> torch.Tensor:
+    """``eyes (N,3)`` moved horizontally, straight away from the centre of each obstacle they are within
+    ``margin`` of (below its top), to ``margin`` outside it."""
+    for x, y, radius, top in layout.obstacles.tolist():
+        offset = eyes[:, :2] - torch.tensor([x, y], dtype=torch.float64)
+        distance = offset.norm(dim=1, keepdim=True).clamp_min(1e-9)
+        inside = (distance[:, 0] < radius + margin) & (eyes[:, 2] < top + margin)
+        moved = torch.tensor([x, y], dtype=torch.float64) + offset / distance * (radius + margin)
+        eyes = torch.cat([torch.where(inside[:, None], moved, eyes[:, :2]), eyes[:, 2:]], dim=1)
+    return eyes
+
+
 def _rand(generator: torch.Generator, n: int, low: float, high: float) -> torch.Tensor:
     return low + (high - low) * torch.rand(n, generator=generator, dtype=torch.float64)
 
@@ -129,7 +145,7 @@ def _room_train(layout: Layout, n: int, generator: torch.Generator) -> tuple[tor
     phase = _rand(generator, 4, 0, 2 * math.pi)
     theta = phase[0] + 2 * math.pi * torch.arange(n, dtype=torch.float64) / n
     height = float(layout.eye_high[2] + 0.25)
-    radii = layout.path_radii * _rand(generator, n, 0.85, 1.15)[:, None]
+    radii = layout.path_radii * _rand(generator, n, 0.9, 1.05)[:, None]
     eyes = layout.path_centre + torch.stack(
         [
             radii[:, 0] * torch.cos(theta),
@@ -185,7 +201,7 @@ def _facade_train(layout: Layout, n: int, generator: torch.Generator) -> tuple[t
 def train_poses(layout: Layout, n: int, generator: torch.Generator) -> torch.Tensor:
     """(n,4,4) training poses covering the layout (outside obstacles, inside its camera box)."""
     eyes, targets = (_room_train if layout.kind == "room" else _facade_train)(layout, n, generator)
-    eyes = torch.maximum(torch.minimum(eyes, layout.eye_high), layout.eye_low)
+    eyes = push_out_of_obstacles(layout, torch.maximum(torch.minimum(eyes, layout.eye_high), layout.eye_low), 0.15)
     return look_at(eyes, targets, _rand(generator, n, -0.05, 0.05))
 
 

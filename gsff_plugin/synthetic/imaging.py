@@ -30,7 +30,7 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur of a (3, H, W) image, std ``sigma`` pixels, edges replicated."""
     if sigma <= 0.05:
         return image
-    radius = max(1, math.ceil(3 * sigma))
+    radius = max(1, math.ceil(4 * sigma))
     x = torch.arange(-radius, radius + 1, dtype=torch.float32)
     kernel = torch.exp(-0.5 * (x / sigma) ** 2)
     kernel = kernel / kernel.sum()

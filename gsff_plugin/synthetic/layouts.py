@@ -55,12 +55,13 @@ def _gain(generator: torch.Generator) -> float:
 
 
 def _place_boxes(generator: torch.Generator, count: int, sizes: list[torch.Tensor], propose) -> list[torch.Tensor]:
-    """Centres (x, y) for boxes of ``sizes``, proposed by ``propose(size)`` and kept clear of each other."""
+    """Centres (x, y) for the first ``count`` boxes of ``sizes``, proposed by ``propose(index, size)`` and kept
+    clear of each other (stops at the first box that finds no place)."""
     centres: list[torch.Tensor] = []
-    for size in sizes[:count]:
+    for index, size in enumerate(sizes[:count]):
         radius = float(size[:2].norm()) / 2
         for _ in range(50):
-            candidate = propose(size)
+            candidate = propose(index, size)
             if all(
                 float((candidate - c).norm()) > radius + float(s[:2].norm()) / 2 + 0.05
                 for c, s in zip(centres, sizes, strict=False)
@@ -76,7 +77,8 @@ def room_layout(
     generator: torch.Generator, extent: tuple[float, float, float], num_boxes: int, num_spheres: int
 ) -> Layout:
     """A room [0, L] x [0, W] x [0, H] seen from inside: floor, ceiling, four walls, posters on the walls,
-    boxes along the walls and spheres on the boxes (or on the floor)."""
+    boxes in the corners (and, in rooms of 2.5 m or more, first a table-high one near the centre), spheres on the boxes
+    (or on the floor)."""
     length, width, height = extent
     wall_styles = ("leaves", "noise", "tiles", "leaves")
     surfaces: list[Surface] = [
@@ -100,7 +102,7 @@ def room_layout(
         surfaces.append(Rect(origin, wall.u / wall_length * w, _t(0, 0, h), "poster", gain=_gain(generator)))
 
     scale = min(length, width) / 3.0
-    radii = _t(0.25 * length, 0.25 * width)
+    radii = _t(0.35 * length, 0.35 * width)
     sizes = [
         _t(
             _uniform(generator, 0.3, 0.7) * scale,
@@ -109,14 +111,26 @@ def room_layout(
         )
         for _ in range(num_boxes)
     ]
+    # In a room of 2.5 m or more the first box is a table-high stand near the centre, in view of the cameras
+    # looking across the room (in a smaller one it would hide most of the floor).
+    central = min(length, width) >= 2.5
+    if central and sizes:
+        sizes[0][2] = _uniform(generator, 0.75, 1.0)
 
-    def propose(size: torch.Tensor) -> torch.Tensor:
-        # Along a random wall, between the wall and the camera ellipse.
-        side = int(torch.randint(4, (1,), generator=generator))
-        half = float(size[:2].norm()) / 2
-        gap = _uniform(generator, 0.05, 0.2) + half
-        along = _uniform(generator, 0.15 + half, (length if side < 2 else width) - 0.15 - half)
-        return [_t(along, gap), _t(along, width - gap), _t(gap, along), _t(length - gap, along)][side]
+    first_corner = int(torch.randint(4, (1,), generator=generator))
+
+    def propose(index: int, size: torch.Tensor) -> torch.Tensor:
+        if central and index == 0:  # near the centre, well inside the camera ellipse
+            return (
+                _t(length / 2, width / 2)
+                + (torch.rand(2, generator=generator, dtype=torch.float64) - 0.5) * 0.1 * scale
+            )
+        # In a corner, clear of the walls by 5-15 cm.
+        corner = (first_corner + index - int(central)) % 4
+        gap = float(size[:2].norm()) / 2 + _uniform(generator, 0.05, 0.15)
+        x = gap if corner in (0, 3) else length - gap
+        y = gap if corner in (0, 1) else width - gap
+        return _t(x, y)
 
     centres = _place_boxes(generator, num_boxes, sizes, propose)
     obstacles = []
@@ -131,7 +145,7 @@ def room_layout(
         if i < len(centres):
             base = torch.cat([centres[i], _t(float(sizes[i][2]))])
         else:
-            base = torch.cat([propose(_t(2 * radius, 2 * radius, 0)), _t(0)])
+            base = torch.cat([propose(i + 1, _t(2 * radius, 2 * radius, 0)), _t(0)])
             obstacles.append(torch.cat([base[:2], _t(radius, 2 * radius)]))
         surfaces.append(
             Sphere(base + _t(0, 0, radius), radius, _style(generator, ("leaves", "noise")), gain=_gain(generator))
@@ -182,7 +196,7 @@ def facade_layout(
         for _ in range(num_boxes)
     ]
 
-    def propose(size: torch.Tensor) -> torch.Tensor:
+    def propose(index: int, size: torch.Tensor) -> torch.Tensor:
         return _t(_uniform(generator, -half + 2, half - 2), _uniform(generator, -8.0, -3.5))
 
     centres = _place_boxes(generator, num_boxes + num_spheres, sizes + [_t(3.0, 3.0, 0)] * num_spheres, propose)

@@ -3,6 +3,12 @@ images, and points on the surfaces for a COLMAP model).
 
 Each stage draws from its own generator seeded by (seed, stage), so the geometry and the Gaussians do not
 change with the number of views and the training views do not change with the number of queries.
+
+What is exact: the surfaces, the Gaussians, the poses, the intrinsics and the points3D. The images are what
+3DGS rendering makes of the Gaussians: splats on a plane are composited in the order of their centres' depths,
+so the nearer ones dominate and a rendered texture moves, with the view, by up to about one splat std
+(0.75 spacing; about 3 px in the tiny preset, 2-3 px in indoor at 640 x 480) towards where the surface
+approaches the camera. More Gaussians (``num_gaussians``) shrink it.
 """
 
 from __future__ import annotations
@@ -62,14 +68,16 @@ class SyntheticScene:
     points_rgb: np.ndarray
     spacing: float
 
-    def depth(self, view: View) -> torch.Tensor:
-        """(H,W) float64 analytic depth (along the optical axis) of the first surface at each pixel centre."""
+    def depth(self, view: View, step: int = 1) -> torch.Tensor:
+        """(H,W) float64 analytic depth (along the optical axis) of the first surface at each pixel centre
+        (inf where none); at every ``step``-th pixel with ``step`` > 1 (see ``cameras.depth_map``)."""
         return depth_map(
             self.surfaces,
             torch.as_tensor(view.K, dtype=torch.float64),
             torch.as_tensor(view.cam_from_world, dtype=torch.float64),
             view.width,
             view.height,
+            step,
         )
 
 

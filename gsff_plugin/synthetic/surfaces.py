@@ -17,7 +17,8 @@ from .textures import sample_texture
 
 @dataclass(frozen=True)
 class Rect:
-    """The parallelogram ``origin + a u + b v``, a, b in [0, 1]; uv = (a, b); front normal along u x v."""
+    """The rectangle ``origin + a u + b v``, a, b in [0, 1], u orthogonal to v; uv = (a, b); front normal
+    along u x v; ``style``: the texture style it gets (see ``layouts.texture_surfaces``)."""
 
     origin: torch.Tensor
     u: torch.Tensor
@@ -25,6 +26,10 @@ class Rect:
     style: str
     texture: torch.Tensor | None = None
     gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        if abs(float(self.u @ self.v)) > 1e-9 * float(self.u.norm() * self.v.norm()):
+            raise ValueError(f"Rect edges must be orthogonal, got u = {self.u.tolist()}, v = {self.v.tolist()}")
 
     @property
     def normal(self) -> torch.Tensor:
@@ -66,17 +71,12 @@ class Rect:
 
     def intersect(self, origins: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
         """Ray parameter t > 0 of the hit of rays ``origins + t directions`` (both sides), inf where none."""
-        n = self.normal
-        denom = directions @ n
-        t = ((self.origin - origins) @ n) / torch.where(denom.abs() < 1e-12, torch.full_like(denom, 1e-12), denom)
+        # Rays parallel to the plane give t = +-inf or nan, and then fail every test below.
+        t = ((self.origin - origins) @ self.normal) / (directions @ self.normal)
         p = origins + t[:, None] * directions - self.origin
-        # Coordinates in the (u, v) basis via the 2x2 Gram system (u and v need not be orthogonal).
-        uu, uv_, vv = self.u @ self.u, self.u @ self.v, self.v @ self.v
-        pu, pv = p @ self.u, p @ self.v
-        det = uu * vv - uv_ * uv_
-        a = (pu * vv - pv * uv_) / det
-        b = (pv * uu - pu * uv_) / det
-        hit = (t > 1e-9) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1) & (denom.abs() >= 1e-12)
+        a = p @ (self.u / (self.u @ self.u))
+        b = p @ (self.v / (self.v @ self.v))
+        hit = (t > 1e-9) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1)
         return torch.where(hit, t, torch.full_like(t, math.inf))
 
 
