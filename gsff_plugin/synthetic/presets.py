@@ -74,13 +74,12 @@ class Preset:
     ) -> Preset:
         """A copy with the given counts or image size (width, height) replaced; checks them."""
         changes: dict = {}
+        minimum = {"num_train": 2, "num_query": 1, "num_gaussians": 1}  # a COLMAP model needs two views
         for name, value in (("num_train", num_train), ("num_query", num_query), ("num_gaussians", num_gaussians)):
             if value is not None:
-                if int(value) < 1:
-                    raise InvalidConfigError(f"{name} must be >= 1, got {value}")
+                if int(value) < minimum[name]:
+                    raise InvalidConfigError(f"{name} must be >= {minimum[name]}, got {value}")
                 changes[name] = int(value)
-        if num_train is not None and int(num_train) < 2:
-            raise InvalidConfigError(f"num_train must be >= 2 (a COLMAP model needs two views), got {num_train}")
         if size is not None:
             width, height = (int(s) for s in size)
             if width < 16 or height < 16:
