@@ -246,10 +246,11 @@ def snowmiku_camera(data_dir: str | Path = DATA_DIR / "snowmiku") -> pycolmap.Ca
 
 def prepare_snowmiku(
     out_dir: str | Path, data_dir: str | Path = DATA_DIR / "snowmiku", extractor: str = "aliked-n16",
-    device: str = "cpu", max_size: int = 640, overwrite: bool = False,
+    device: str = "cpu", max_size: int = 640, map_every: int = 1, overwrite: bool = False,
 ) -> SceneFiles:
     """The distorted snowmiku photos with poses from ``cameras.json``; points3D triangulated from the training
-    photos (keypoints of ``extractor``, matched over pose-chosen pairs, COLMAP's triangulator at the poses)."""
+    photos (keypoints of ``extractor``, matched over pose-chosen pairs, COLMAP's triangulator at the poses).
+    ``map_every``: only every ``map_every``-th training photo (sorted) goes into the model (lighter maps)."""
     import tempfile
 
     from gsff_plugin.baselines.sfm_map import build_sfm_map
@@ -266,6 +267,7 @@ def prepare_snowmiku(
         raise NameMismatchError(f"{images_dir}: {len(missing)} photos named in cameras.json are missing: {missing[:5]}")
     camera = snowmiku_camera(data_dir)
     train, queries = held_out(poses)
+    train = train[::map_every]
     with tempfile.TemporaryDirectory(prefix="gsff-snowmiku-") as tmp:
         write_model(Path(tmp), camera, {n: poses[n] for n in train}, np.empty((0, 3)), np.empty((0, 3)))
         views = load_views(tmp, images_dir, max_size=max_size)
@@ -281,9 +283,12 @@ def prepare_snowmiku(
 
 
 def prepare_snowmiku_colmap(
-    out_dir: str | Path, data_dir: str | Path = DATA_DIR / "snowmiku_colmap", overwrite: bool = False
+    out_dir: str | Path, data_dir: str | Path = DATA_DIR / "snowmiku_colmap", map_every: int = 1,
+    overwrite: bool = False,
 ) -> SceneFiles:
-    """The undistorted snowmiku dataset with its photometrically fitted 3DGS (linked, not copied)."""
+    """The undistorted snowmiku dataset with its photometrically fitted 3DGS (linked, not copied).
+    ``map_every``: only every ``map_every``-th training photo (sorted) goes into the model; the 3DGS was fitted
+    on all 84 either way."""
     data_dir = Path(data_dir)
     reconstruction = read_reconstruction(_require(data_dir / "sparse", "the sparse model"))
     poses = {}
@@ -292,6 +297,7 @@ def prepare_snowmiku_colmap(
         pose[:3] = image.cam_from_world().matrix()
         poses[image.name] = pose
     train, queries = held_out(poses)
+    train = train[::map_every]
     camera = reconstruction.cameras[next(iter(reconstruction.images.values())).camera_id]
     points = list(reconstruction.points3D.values())
     xyz = np.array([p.xyz for p in points], dtype=np.float64)

@@ -122,6 +122,9 @@ def test_snowmiku_colmap_scene(tmp_path):
     for name, pose in scene.gt_poses().items():
         np.testing.assert_allclose(pose, reference[name], atol=1e-12)
     assert len(load_gaussians(scene.gaussians)) == 25_784 and scene.photometric
+    lighter = prepare_snowmiku_colmap(tmp_path / "lighter", SNOWMIKU_COLMAP, map_every=4)
+    assert sorted(model_poses(lighter.colmap_dir)) == sorted(model_poses(scene.colmap_dir))[::4]
+    assert [name for name, _ in lighter.query_list()] == [name for name, _ in queries]
 
 
 @pytest.mark.slow
