@@ -11,14 +11,16 @@ from pathlib import Path
 
 from . import logger
 
-DEMO_PRESET = "tiny"
+DEMO_PRESET = "demo"
+"""The tiny room at the working resolution of real maps (640x480, 100k Gaussians): about 1-2 minutes on 2 cores."""
 
 
 def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, method: str = "split",
-             device: str = "auto", overwrite: bool = False) -> dict:
+             device: str = "auto", overwrite: bool = False, scene=None) -> dict:
     """Run the whole pipeline on a synthetic scene in ``out_dir``; returns the eval summary plus map facts.
 
-    ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses.
+    ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses. ``scene``:
+    an already made ``SyntheticScene`` to use instead of ``make_scene(preset, seed)``.
     """
     from .adapters import read_results
     from .adapters.atomic import atomic_write_text
@@ -34,9 +36,10 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     seconds = {}
 
     clock = time.perf_counter()
-    logger.info("step 1/4: making the synthetic '%s' scene (seed %d): textured surfaces covered by Gaussians, "
-                "training and query cameras, rendered images -> %s", preset, seed, scene_dir)
-    scene = make_scene(preset, seed=seed)
+    if scene is None:
+        logger.info("step 1/4: making the synthetic '%s' scene (seed %d): textured surfaces covered by "
+                    "Gaussians, training and query cameras, rendered images -> %s", preset, seed, scene_dir)
+        scene = make_scene(preset, seed=seed)
     write_scene(scene, scene_dir, overwrite=overwrite)
     seconds["scene"] = time.perf_counter() - clock
 

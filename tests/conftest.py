@@ -1,3 +1,30 @@
-"""Test session set-up: importing the package first sets its OpenMP wait policy before torch loads."""
+"""Test session set-up and the expensive fixtures shared by several test modules.
+
+Importing the package first sets its OpenMP wait policy before torch loads. The tiny synthetic scene and the
+demo run (scene -> SplitGS-Loc map -> localized queries) are made once per session.
+"""
+
+from __future__ import annotations
+
+import pytest
 
 import gsff_plugin  # noqa: F401  (sets OMP_WAIT_POLICY=PASSIVE unless the environment says otherwise)
+
+
+@pytest.fixture(scope="session")
+def demo_scene():
+    """The rendered scene of ``gsff demo`` (preset ``demo``, seed 0); read-only: tests must not modify it."""
+    from gsff_plugin.demo import DEMO_PRESET
+    from gsff_plugin.synthetic import make_scene
+
+    return make_scene(DEMO_PRESET, seed=0)
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory, demo_scene):
+    """``gsff demo`` as the README runs it: ``(out_dir, summary)`` with out_dir/scene, out_dir/map, results."""
+    from gsff_plugin.demo import run_demo
+
+    out_dir = tmp_path_factory.mktemp("demo")
+    summary = run_demo(out_dir, seed=0, device="cpu", scene=demo_scene)
+    return out_dir, summary

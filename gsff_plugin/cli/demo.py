@@ -9,7 +9,7 @@ def register(subparsers) -> None:
         description="Runs synth -> build -> localize -> eval on a built-in scene and prints a short table.",
     )
     parser.add_argument("--out", default="gsff_demo", help="output folder (default ./gsff_demo)")
-    parser.add_argument("--preset", default="tiny", help="synthetic scene preset (default tiny)")
+    parser.add_argument("--preset", default="demo", help="synthetic scene preset (default demo: a small room)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--method", default="split", choices=["split", "plug"])
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")

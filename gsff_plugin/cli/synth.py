@@ -16,7 +16,7 @@ def register(subparsers) -> None:
     parser.add_argument(
         "--preset",
         default="tiny",
-        choices=["tiny", "indoor", "outdoor"],
+        choices=["tiny", "demo", "indoor", "outdoor"],
         help="tiny: small room for tests; indoor: 7Scenes-like room; outdoor: Cambridge-like facade (default tiny)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")

@@ -219,7 +219,7 @@ def _propose_query(
             layout.close_targets[int(torch.randint(len(layout.close_targets), (1,), generator=generator))]
         ]
         sample = target_surface.random_samples(1, generator)
-        distance = float(_rand(generator, 1, 0.3, 0.6) if room else _rand(generator, 1, 2.5, 5.0))
+        distance = float(_rand(generator, 1, 0.6, 0.9) if room else _rand(generator, 1, 2.5, 5.0))
         tilt = torch.randn(3, generator=generator, dtype=torch.float64) * 0.3
         offset = sample.normals[0] + tilt - (tilt @ sample.normals[0]) * sample.normals[0]
         eye = sample.points[0] + distance * offset / offset.norm()

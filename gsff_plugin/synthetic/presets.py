@@ -1,5 +1,6 @@
 """Named settings of synthetic scenes: ``indoor`` (a 7Scenes-like room), ``outdoor`` (a Cambridge-like
-façade) and ``tiny`` (a small room for unit tests). Lengths in metres, sizes in pixels."""
+façade), ``tiny`` (a small room for unit tests) and ``demo`` (that room at 640x480 with 100k Gaussians, for
+``gsff demo``). Lengths in metres, sizes in pixels."""
 
 from __future__ import annotations
 
@@ -96,6 +97,20 @@ PRESETS: dict[str, Preset] = {
         num_gaussians=36_000,
         width=320,
         height=240,
+        hfov_deg=62.0,
+        num_train=12,
+        num_query=4,
+        num_points3d=3000,
+        num_boxes=2,
+        num_spheres=1,
+    ),
+    "demo": Preset(
+        name="demo",
+        layout="room",
+        extent=(2.4, 2.0, 2.1),
+        num_gaussians=100_000,
+        width=640,
+        height=480,
         hfov_deg=62.0,
         num_train=12,
         num_query=4,

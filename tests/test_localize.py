@@ -1,0 +1,143 @@
+"""Localization against maps whose 3D points come from exact geometry (no map builder involved).
+
+The map is made from the demo synthetic scene's training images: ALIKED keypoints back-projected through the
+analytic surface depth at their pixel, with their own descriptors. Queries (rendered at novel poses, degraded)
+must come back within 5 cm / 5 deg of the exact pose: this checks the resize, camera rescaling, pixel
+convention, matching and PnP of ``localize_image`` / ``localize`` end to end.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+from gsff_plugin.eval.metrics import compute_errors
+
+from gsff_plugin.errors import MapFormatError
+from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
+from gsff_plugin.gsff_map import GSFFMap, Observations
+from gsff_plugin.localize import LocalizerConfig, localize, localize_image, stats_paths
+
+
+@pytest.fixture(scope="module")
+def scene(demo_scene):
+    return demo_scene
+
+
+@pytest.fixture(scope="module")
+def geometric_map(scene):
+    """A map of keypoints of every training view lifted to 3D with the exact depth."""
+    extractor = get_extractor(DEFAULT_EXTRACTOR, "cpu")
+    xyz, descriptors, view_ids, pixels_xy = [], [], [], []
+    for view_id, (view, image) in enumerate(zip(scene.train_views, scene.train_images, strict=True)):
+        keypoints = extractor.detect(image, num_keypoints=512)
+        depth = scene.depth(view)
+        pixels = keypoints.points.double()
+        column, row = pixels[:, 0].long().clamp(0, view.width - 1), pixels[:, 1].long().clamp(0, view.height - 1)
+        z = depth[row, column]
+        keep = torch.isfinite(z)
+        rays = torch.cat([pixels[keep], torch.ones(int(keep.sum()), 1, dtype=torch.float64)], 1)
+        cam = (torch.linalg.inv(torch.as_tensor(view.K)) @ rays.T).T * z[keep, None]
+        pose = torch.as_tensor(view.cam_from_world)
+        rotation, translation = pose[:3, :3], pose[:3, 3]
+        xyz.append((cam - translation) @ rotation)  # world = R^T (cam - t), row-wise
+        descriptors.append(keypoints.descriptors[keep])
+        pixels_xy.append(pixels[keep])
+        view_ids.append(torch.full((int(keep.sum()),), view_id))
+    num_points = sum(len(points) for points in xyz)
+    observations = Observations(offsets=np.arange(num_points + 1), view_ids=torch.cat(view_ids),
+                                pixels_xy=torch.cat(pixels_xy), weights=np.ones(num_points, np.float32))
+    return GSFFMap(xyz=torch.cat(xyz), descriptors=torch.cat(descriptors), extractor=DEFAULT_EXTRACTOR,
+                   max_size=max(scene.train_views[0].width, scene.train_views[0].height),
+                   views=scene.train_views, observations=observations)
+
+
+def pinhole_camera(view, scale: float = 1.0) -> pycolmap.Camera:
+    K = view.K
+    return pycolmap.Camera(model="PINHOLE", width=round(view.width * scale), height=round(view.height * scale),
+                           params=[K[0, 0] * scale, K[1, 1] * scale, K[0, 2] * scale, K[1, 2] * scale])
+
+
+def errors_of(view, result):
+    gt = {view.name: view.cam_from_world}
+    errors = compute_errors(gt, {view.name: result.cam_from_world})
+    return errors.t_err[0], errors.r_err[0]
+
+
+def test_queries_localize_within_5cm_5deg(scene, geometric_map):
+    for view, image in zip(scene.query_views, scene.query_images, strict=True):
+        result = localize_image(geometric_map, image, pinhole_camera(view), name=view.name)
+        assert result.success, result.reason
+        t_err, r_err = errors_of(view, result)
+        assert t_err < 0.05 and r_err < 5.0, (view.name, t_err, r_err)
+        assert 0 < result.num_inliers <= result.num_matches <= result.num_keypoints
+        assert 0 <= result.num_many_to_one <= result.num_matches
+
+
+def test_query_at_twice_the_resolution_is_rescaled_not_misread(scene, geometric_map):
+    view, image = scene.query_views[0], scene.query_images[0]
+    large = torch.nn.functional.interpolate(image[None], scale_factor=2, mode="bilinear", align_corners=False)[0]
+    result = localize_image(geometric_map, large, pinhole_camera(view, scale=2.0), name=view.name)
+    assert result.success, result.reason
+    t_err, r_err = errors_of(view, result)
+    assert t_err < 0.05 and r_err < 5.0
+
+
+def test_image_and_camera_sizes_must_agree(scene, geometric_map):
+    from gsff_plugin.errors import GSFFError
+
+    view, image = scene.query_views[0], scene.query_images[0]
+    with pytest.raises(GSFFError, match="camera is"):
+        localize_image(geometric_map, image, pinhole_camera(view, scale=2.0))
+
+
+def test_same_seed_same_pose(scene, geometric_map):
+    view, image = scene.query_views[1], scene.query_images[1]
+    first = localize_image(geometric_map, image, pinhole_camera(view), LocalizerConfig(seed=3))
+    second = localize_image(geometric_map, image, pinhole_camera(view), LocalizerConfig(seed=3))
+    np.testing.assert_array_equal(first.cam_from_world, second.cam_from_world)
+
+
+def test_batch_records_failures_and_keeps_going(scene, geometric_map, tmp_path):
+    from gsff_plugin.adapters import read_results, write_query_list
+    from gsff_plugin.adapters.map_io import write_map
+    from gsff_plugin.adapters.synthetic_io import write_png
+
+    map_dir = tmp_path / "map"
+    write_map(geometric_map, map_dir)
+    images = tmp_path / "images"
+    queries = []
+    for view, image in zip(scene.query_views, scene.query_images, strict=True):
+        write_png(images / view.name, image)
+        queries.append((view.name, pinhole_camera(view)))
+    queries.append(("query/missing.png", pinhole_camera(scene.query_views[0])))
+    write_query_list(tmp_path / "queries.txt", queries)
+
+    out = tmp_path / "results.txt"
+    results = localize(map_dir, tmp_path / "queries.txt", images, out, device="cpu")
+    assert [r.name for r in results] == [name for name, _ in queries]
+    poses = read_results(out)
+    assert sorted(poses) == sorted(v.name for v in scene.query_views)  # the failed query has no line
+    stats_path, summary_path = stats_paths(out)
+    records = [json.loads(line) for line in stats_path.read_text().splitlines()]
+    assert [r["name"] for r in records] == [name for name, _ in queries]
+    missing = records[-1]
+    assert not missing["success"] and "cannot read the image" in missing["reason"]
+    summary = json.loads(summary_path.read_text())
+    assert summary["num_queries"] == len(queries) and summary["num_localized"] == len(scene.query_views)
+    assert summary["failed"] == {"query/missing.png": missing["reason"]}
+    gt = {v.name: v.cam_from_world for v in scene.query_views}
+    errors = compute_errors(gt, poses)
+    assert np.all(errors.t_err < 0.05) and np.all(errors.r_err < 5.0)
+
+
+def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
+    empty = GSFFMap(xyz=np.zeros((0, 3)), descriptors=np.zeros((0, 128), np.float32), extractor=DEFAULT_EXTRACTOR,
+                    max_size=640)
+    monkeypatch.setattr(GSFFMap, "load", classmethod(lambda cls, *args, **kwargs: empty))
+    (tmp_path / "queries.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
+    with pytest.raises(MapFormatError, match="no points"):
+        localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", device="cpu")
