@@ -17,8 +17,9 @@ Scenes:
   points3D triangulated from the training photos at their poses (``baselines.build_sfm_map``).
 - ``snowmiku_colmap``: the same photos undistorted (PINHOLE) with the ground-truth model and a photometrically
   fitted 3DGS (``gaussians_fit.ply``, fitted on the non-held-out photos); the same every-8th queries.
-For ``lund_door`` and ``snowmiku`` the Gaussians come from the points (``gaussians_from_points3d``): they are
-NOT photometrically trained, and ``scene.json`` says so.
+For ``lund_door`` and ``snowmiku`` the Gaussians come from the points (``gaussians_from_points3d``) after
+isolated points are dropped (``drop_isolated_points``: their neighbour-distance scales would make blobs that
+occlude whole views): they are NOT photometrically trained, and ``scene.json`` says so.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
+import torch
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError, NameMismatchError
@@ -39,13 +41,19 @@ from .atomic import atomic_folder
 from .colmap import read_reconstruction
 from .hloc_io import read_query_list, read_results, write_query_list, write_results
 from .ply import write_ply
-from .points_init import gaussians_from_points3d
+from .points_init import gaussians_from_points3d, knn_distances
 
 DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 """``shared/data/real`` beside the project checkout."""
 QUERY_EVERY = 8
 """Every 8th photo by sorted name is held out (Inria 3DGS's ``llffhold``: indices 0, 8, 16, ...)."""
-NOT_TRAINED = "Gaussians initialised from the COLMAP points3D (gaussians_from_points3d), NOT photometrically trained"
+NOT_TRAINED = (
+    "Gaussians initialised from the COLMAP points3D (gaussians_from_points3d, isolated points dropped), "
+    "NOT photometrically trained"
+)
+ISOLATION_NEIGHBOURS = 8
+ISOLATION_RATIO = 2.5
+ISOLATION_PASSES = 2
 SCENE_FILE = "scene.json"
 
 
@@ -170,6 +178,23 @@ def write_model(
     reconstruction.write(str(out_dir))
 
 
+def drop_isolated_points(
+    xyz: np.ndarray, neighbours: int = ISOLATION_NEIGHBOURS, ratio: float = ISOLATION_RATIO,
+    passes: int = ISOLATION_PASSES,
+) -> np.ndarray:
+    """(N,) bool: points kept after ``passes`` rounds of dropping those whose mean distance to their
+    ``neighbours`` nearest others exceeds ``ratio`` times the median of that distance (over the points left)."""
+    keep = np.ones(len(xyz), dtype=bool)
+    for _ in range(passes):
+        rows = np.nonzero(keep)[0]
+        if len(rows) <= neighbours:
+            break
+        points = torch.from_numpy(np.asarray(xyz, dtype=np.float64)[rows])
+        distances = knn_distances(points, points, neighbours, exclude_self=True).mean(dim=1).numpy()
+        keep[rows[distances > ratio * np.median(distances)]] = False
+    return keep
+
+
 def _write_scene(
     tmp: Path, name: str, source: Path, images_dir: Path, camera: pycolmap.Camera,
     train: dict[str, np.ndarray], queries: dict[str, np.ndarray], xyz: np.ndarray, rgb: np.ndarray,
@@ -179,14 +204,17 @@ def _write_scene(
     write_model(tmp / "sparse", camera, train, xyz, rgb)
     (tmp / "images").symlink_to(images_dir.resolve(), target_is_directory=True)
     if gaussians_link is None:
-        write_ply(tmp / "gaussians.ply", gaussians_from_points3d(xyz, rgb))
+        kept = drop_isolated_points(xyz)
+        write_ply(tmp / "gaussians.ply", gaussians_from_points3d(xyz[kept], rgb[kept]))
+        num_gaussians = int(kept.sum())
     else:
         (tmp / "gaussians.ply").symlink_to(gaussians_link.resolve())
+        num_gaussians = None
     write_query_list(tmp / "queries_with_intrinsics.txt", [(q, camera) for q in sorted(queries)])
     write_results(tmp / "queries_gt.txt", queries)
     info = {
         "name": name, "source": str(source), "gaussians": gaussians_note, "photometric": photometric,
-        "num_points3d": len(xyz), "train": sorted(train), "queries": sorted(queries),
+        "num_points3d": len(xyz), "num_gaussians": num_gaussians, "train": sorted(train), "queries": sorted(queries),
     }
     (tmp / SCENE_FILE).write_text(json.dumps(info, indent=1) + "\n", encoding="utf-8")
 

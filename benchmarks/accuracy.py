@@ -3,8 +3,8 @@
 Rows (one extractor, one localizer and one RANSAC setting for all; ``LocalizerConfig()`` defaults):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
 - Projection+Average (paper Table 3b): ``baselines.select_projection_average`` at PlugGS-Loc's anchor budget;
-- NN upsampling (paper Table 3b): ``baselines.select_nn_upsampled`` at 3/4 of SplitGS-Loc's anchors (4 map
-  points per parent instead of 3: maps of about equal size);
+- NN upsampling (paper Table 3b): ``baselines.select_nn_upsampled`` with anchors = SplitGS-Loc's map points / 4
+  on the same scene (each chosen parent brings itself and 3 midpoints): maps of about equal size;
 - SfM map (the "HLoc / Active Search" row): ``baselines.build_sfm_map`` on the training views.
 
 Scenes (prepared once into ``--work`` and reused): synthetic indoor and outdoor scenes (``gsff_plugin.synthetic``,
@@ -141,14 +141,15 @@ def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
 
 
 def row_config(row: str, features: str, **overrides) -> BuildConfig:
-    """The build configuration of a Gaussian row (the SfM row has its own ``SfMConfig``)."""
+    """The build configuration of a Gaussian row (the SfM row has its own ``SfMConfig``). NN upsampling without
+    an ``anchors`` override takes 3/4 of SplitGS-Loc's (the suite passes SplitGS-Loc's map points / 4)."""
     if row in ("split", "plug"):
         return BuildConfig.preset(row, extractor=features, **overrides)
     if row == "proj-avg":
         return BuildConfig.preset("plug", extractor=features, **overrides)
     if row == "nn-upsampling":
-        anchors = overrides.pop("anchors", BuildConfig.preset("split").anchors)
-        return BuildConfig.preset("split", extractor=features, anchors=3 * anchors // 4, **overrides)
+        overrides.setdefault("anchors", 3 * BuildConfig.preset("split").anchors // 4)
+        return BuildConfig.preset("split", extractor=features, **overrides)
     raise ValueError(f"row {row!r} has no BuildConfig")
 
 
@@ -404,7 +405,11 @@ def main() -> None:
             scenes = prepare(spec, args.work, args.features)
             results[spec.name] = []
             for row in args.rows:
-                config = None if row == "sfm" else row_config(row, args.features)
+                split = [e for e in results[spec.name] if e["row"] == "split"]
+                overrides = {}
+                if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent
+                    overrides["anchors"] = max(1, round(split[0]["map_points"] / 4))
+                config = None if row == "sfm" else row_config(row, args.features, **overrides)
                 clock = time.perf_counter()
                 results[spec.name].append(run_row(row, scenes, config, args.features, localizer, args.work,
                                                   args.device))

@@ -8,6 +8,7 @@ import pytest
 import torch
 from gsff_plugin.adapters import load_gaussians, load_views, read_reconstruction
 from gsff_plugin.adapters.real_scenes import (
+    drop_isolated_points,
     held_out,
     poses_from_inria_cameras,
     prepare_lund_door,
@@ -67,6 +68,13 @@ def test_cameras_bin_truncated_is_an_input_error(tmp_path):
         read_cameras_bin(tmp_path / "cameras.bin")
 
 
+def test_drop_isolated_points_grid_with_outliers():
+    grid = np.stack(np.meshgrid(*[np.arange(10.0)] * 3), axis=-1).reshape(-1, 3)
+    outliers = np.array([[30.0, 0, 0], [0, 45, 0], [-20, -20, -20], [-22, -20, -20]])  # a far pair too
+    keep = drop_isolated_points(np.concatenate([grid, outliers]))
+    assert keep[:1000].all() and not keep[1000:].any()
+
+
 def test_held_out_every_eighth_by_sorted_name():
     names = [f"{i:03d}.jpg" for i in range(97)][::-1]
     train, queries = held_out(names)
@@ -103,8 +111,9 @@ def test_lund_door_fold(tmp_path):
     np.testing.assert_allclose(scene.gt_poses()[query], gt[query], atol=1e-6)  # text quaternions: 1e-7 off unit
     kept = np.array([xyz for xyz, seen in points if sum(i != ids[query] for i in seen) >= 2])
     gaussians = load_gaussians(scene.gaussians)
-    assert len(gaussians) == len(kept) and len(kept) < len(points)
-    np.testing.assert_allclose(np.sort(gaussians.means.double().numpy(), axis=0), np.sort(kept, axis=0), atol=1e-5)
+    assert len(kept) < len(points) and 0.95 * len(kept) < len(gaussians) < len(kept)  # isolated points dropped
+    nearest = torch.cdist(gaussians.means.double(), torch.from_numpy(kept)).min(dim=1).values
+    assert float(nearest.max()) < 1e-5
     views = load_views(scene.colmap_dir, scene.images_dir, 640)
     assert len(views) == 11 and views[0].distortion and (views[0].width, views[0].height) == (428, 640)
     assert not read_scene(scene.root).photometric and "NOT photometrically trained" in scene.gaussians_note

@@ -5,8 +5,9 @@ nearest other centres; the new ones copy the rest of their parent's attributes (
 colour). The SplitGS-Loc pipeline then runs on that set with the upsampling in place of the split:
 pre-filter on the input, upsample the survivors, aggregate weights on the upsampled set, score each parent by
 the mean psi of its group (itself and its midpoints), sample on parent centres and keep every member of a
-chosen group with a non-empty weight set. A parent yields up to 4 map points where a split one yields 3: give
-3/4 of SplitGS-Loc's anchors for maps of equal size.
+chosen group with a non-empty weight set. A parent yields up to 4 map points (all 4 as a rule: the midpoints
+keep the parent's opacity), a split one up to 3 (side children at 1/6 of the opacity often miss tau): for a map
+of M points give about M / 4 anchors.
 """
 
 from __future__ import annotations
