@@ -173,7 +173,9 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features:
 
 
 class SharedDetections:
-    """While active, ``extractor.detect`` is memoised by image content; ``seconds`` keeps each first call's time."""
+    """While active (``with``), ``extractor.detect`` is memoised by image content, across every ``with`` block of
+    this object (one object per scene: the rows share the query keypoints); ``seconds`` keeps each first call's
+    time."""
 
     def __init__(self, extractor) -> None:
         self.extractor = extractor
@@ -219,13 +221,12 @@ def localize_scene(gsff_map: GSFFMap, scene: SceneFiles, config: LocalizerConfig
     return estimates, records
 
 
-def run_row(row, scenes, config, features, localizer, work, device) -> dict:
+def run_row(row, scenes, config, features, localizer, work, device, shared: SharedDetections) -> dict:
     """Build and localize one row on every folder of a scene (folds pooled); the row's table entry."""
-    extractor = get_extractor(features, device)
     gt, estimates, records, points, megabytes, seconds, database = {}, {}, [], [], [], [], []
     for scene in scenes:
         gsff_map, mapping_seconds = build_row(row, scene, config, features, work, device)
-        with SharedDetections(extractor) as shared:
+        with shared:
             found, per_query = localize_scene(gsff_map, scene, localizer, shared, device)
         gt.update(scene.gt_poses())
         estimates.update(found)
@@ -331,6 +332,7 @@ def sweep_configs() -> list[tuple[str, str, BuildConfig | None, dict]]:
 
 def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfig) -> str:
     scenes = prepare(scene_spec, work, args.features)
+    shared = SharedDetections(get_extractor(args.features, args.device))
     done: dict[tuple, dict] = {}
     rows = []
     for series, row, values in sweep_configs():
@@ -338,7 +340,7 @@ def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfi
         key = (row, config)
         if key not in done:
             logger.info("sweep %s: %s %s", series, row, values)
-            done[key] = run_row(row, scenes, config, args.features, localizer, work, args.device)
+            done[key] = run_row(row, scenes, config, args.features, localizer, work, args.device, shared)
         rows.append((series, row, values, done[key]))
     lines = [f"### sweep on {scene_spec.name}", "", "| series | method | setting | median cm / deg | 5cm/5deg | "
              "points | MB | mapping s |", "|---|---|---|---|---|---|---|---|"]
@@ -403,6 +405,7 @@ def main() -> None:
         results, sections = {}, []
         for spec in specs:
             scenes = prepare(spec, args.work, args.features)
+            shared = SharedDetections(get_extractor(args.features, args.device))
             results[spec.name] = []
             for row in args.rows:
                 split = [e for e in results[spec.name] if e["row"] == "split"]
@@ -412,7 +415,7 @@ def main() -> None:
                 config = None if row == "sfm" else row_config(row, args.features, **overrides)
                 clock = time.perf_counter()
                 results[spec.name].append(run_row(row, scenes, config, args.features, localizer, args.work,
-                                                  args.device))
+                                                  args.device, shared))
                 print(f"{spec.name:>22} {LABELS[row]:>22}: {table_row('', results[spec.name][-1])} "
                       f"({time.perf_counter() - clock:.0f} s)", flush=True)
             sections.append(scene_section(spec.name, scenes, results[spec.name]))
