@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from .errors import InvalidConfigError
+from .features import DEFAULT_EXTRACTOR
 from .splitting import check_beta
 
 METHODS = ("split", "plug")
@@ -41,7 +42,7 @@ class BuildConfig:
     k: int = 32
     seed: int = 0
     max_size: int = 640
-    extractor: str = "aliked-n16"
+    extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
 
     def __post_init__(self) -> None:

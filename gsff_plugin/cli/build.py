@@ -16,7 +16,8 @@ def register(subparsers) -> None:
     parser.add_argument("--out", required=True, help="map folder to write (must not exist unless --overwrite)")
     parser.add_argument("--method", default="split", choices=["split", "plug", "split-fast", "plug-fast"],
                         help="split = SplitGS-Loc (default), plug = PlugGS-Loc")
-    parser.add_argument("--features", dest="extractor", help="feature extractor name (default aliked-n16)")
+    parser.add_argument("--features", dest="extractor",
+                        help="feature extractor: disk (default), aliked-n16, aliked-t16, aliked-n32")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     parser.add_argument("--max-size", type=int, help="longest image edge of the working resolution (640)")
     parser.add_argument("--tau", type=float, help="composition-weight threshold (0.1)")
