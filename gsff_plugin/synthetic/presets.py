@@ -89,35 +89,25 @@ class Preset:
         return replace(self, **changes)
 
 
+TINY = Preset(  # a small room for unit tests; the demo preset is it at 640x480
+    name="tiny",
+    layout="room",
+    extent=(2.4, 2.0, 2.1),
+    num_gaussians=36_000,
+    width=320,
+    height=240,
+    hfov_deg=62.0,
+    num_train=12,
+    num_query=4,
+    num_points3d=3000,
+    num_boxes=2,
+    num_spheres=1,
+)
+
+
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset(
-        name="tiny",
-        layout="room",
-        extent=(2.4, 2.0, 2.1),
-        num_gaussians=36_000,
-        width=320,
-        height=240,
-        hfov_deg=62.0,
-        num_train=12,
-        num_query=4,
-        num_points3d=3000,
-        num_boxes=2,
-        num_spheres=1,
-    ),
-    "demo": Preset(
-        name="demo",
-        layout="room",
-        extent=(2.4, 2.0, 2.1),
-        num_gaussians=100_000,
-        width=640,
-        height=480,
-        hfov_deg=62.0,
-        num_train=12,
-        num_query=4,
-        num_points3d=3000,
-        num_boxes=2,
-        num_spheres=1,
-    ),
+    "tiny": TINY,
+    "demo": replace(TINY, name="demo", num_gaussians=100_000, width=640, height=480),
     "indoor": Preset(
         name="indoor",
         layout="room",
