@@ -113,10 +113,27 @@ SUITES = {
 """``snowmiku84``: the fitted snowmiku 3DGS mapped from all 84 training photos (run with ``--rows split plug``)."""
 
 
+def source_digest(*modules) -> str:
+    """8 hex digits of the source files of ``modules`` (packages: every .py file in them): a scene cached under
+    an older version of the code that makes it is not reused."""
+    digest = hashlib.sha1()
+    for module in modules:
+        path = Path(module.__file__)
+        files = sorted(path.parent.glob("*.py")) if path.name == "__init__.py" else [path]
+        for file in files:
+            digest.update(file.read_bytes())
+    return digest.hexdigest()[:8]
+
+
 def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
-    """The scene folder(s) of ``spec`` in ``work`` (made once, then reused): one per lund_door fold."""
-    root = work / "scenes"
+    """The scene folder(s) of ``spec`` in ``work`` (made once per version of the code that makes them, then
+    reused): one per lund_door fold."""
+    import gsff_plugin.adapters.real_scenes as real_scenes
+
+    import gsff_plugin.synthetic as synthetic_package
+
     if spec.kind == "synthetic":
+        root = work / "scenes" / source_digest(synthetic_package)
         key = "".join(f"-{k}{v[0]}x{v[1]}" if k == "size" else f"-{k}{v}" for k, v in sorted(spec.overrides.items()))
         folder = root / f"{spec.name}{key}"
         if not folder.is_dir():
@@ -126,6 +143,7 @@ def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
 
             write_scene(make_scene(spec.preset, seed=spec.seed, **spec.overrides), folder)
         return [read_scene(folder)]
+    root = work / "scenes" / source_digest(real_scenes)
     if spec.kind == "lund_door":
         folders = [root / f"lund_door-fold{fold}" for fold in spec.folds]
         return [read_scene(f) if f.is_dir() else prepare_lund_door(f, fold) for f, fold in zip(folders, spec.folds,
