@@ -172,12 +172,14 @@ def row_config(row: str, features: str, **overrides) -> BuildConfig:
 
 
 def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features: str, work: Path,
-              device: str) -> tuple[GSFFMap, float]:
-    """The map of one row on one scene folder and its mapping seconds (inputs to finished map, not writing)."""
+              device: str, map_name: str = "") -> tuple[GSFFMap, float]:
+    """The map of one row on one scene folder and its mapping seconds (inputs to finished map, not writing).
+    SplitGS-Loc / PlugGS-Loc maps are also written to ``work/maps/<scene>/<map_name or row>``."""
     start = time.perf_counter()
     if row in ("split", "plug"):
-        gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, work / "maps" / scene.name / row,
-                             device=device, overwrite=True, config=config)
+        gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians,
+                             work / "maps" / scene.name / (map_name or row), device=device, overwrite=True,
+                             config=config)
         return gsff_map, float(gsff_map.stats["total_seconds"])
     if row in ("proj-avg", "nn-upsampling"):
         selector = select_projection_average if row == "proj-avg" else select_nn_upsampled
@@ -239,11 +241,13 @@ def localize_scene(gsff_map: GSFFMap, scene: SceneFiles, config: LocalizerConfig
     return estimates, records
 
 
-def run_row(row, scenes, config, features, localizer, work, device, shared: SharedDetections) -> dict:
-    """Build and localize one row on every folder of a scene (folds pooled); the row's table entry."""
+def run_row(row, scenes, config, features, localizer, work, device, shared: SharedDetections,
+            map_name: str = "") -> dict:
+    """Build and localize one row on every folder of a scene (folds pooled); the row's table entry, with every
+    query's errors (``queries``: name -> [metres, degrees], inf / 180 when not localized)."""
     gt, estimates, records, points, megabytes, seconds, database = {}, {}, [], [], [], [], []
     for scene in scenes:
-        gsff_map, mapping_seconds = build_row(row, scene, config, features, work, device)
+        gsff_map, mapping_seconds = build_row(row, scene, config, features, work, device, map_name)
         with shared:
             found, per_query = localize_scene(gsff_map, scene, localizer, shared, device)
         gt.update(scene.gt_poses())
@@ -255,7 +259,8 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         if row == "sfm":  # what hloc keeps besides: every training keypoint, float16 (x, y, score, descriptor)
             database.append(gsff_map.stats["counts"]["keypoints"] * (gsff_map.descriptor_dim + 3) * 2 / 1e6)
         del gsff_map
-    summary = summarize(compute_errors(gt, estimates))
+    errors = compute_errors(gt, estimates)
+    summary = summarize(errors)
     return {
         "row": row, "median_t_cm": summary["median_t_cm"], "median_r_deg": summary["median_r_deg"],
         "recall": {key: summary["recall"][key] for key in RECALLS},
@@ -267,6 +272,7 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         "inliers": float(np.mean([r["inliers"] for r in records])),
         "config": dataclasses.asdict(config) if config is not None else dataclasses.asdict(SfMConfig()),
         "keypoint_database_mb": float(np.mean(database)) if database else None,
+        "queries": {n: [float(t), float(r)] for n, t, r in zip(errors.names, errors.t_err, errors.r_err, strict=True)},
     }
 
 
@@ -358,7 +364,8 @@ def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfi
         key = (row, config)
         if key not in done:
             logger.info("sweep %s: %s %s", series, row, values)
-            done[key] = run_row(row, scenes, config, args.features, localizer, work, args.device, shared)
+            done[key] = run_row(row, scenes, config, args.features, localizer, work, args.device, shared,
+                                map_name=f"sweep-{row}")
         rows.append((series, row, values, done[key]))
     lines = [f"### sweep on {scene_spec.name}", "", "| series | method | setting | median cm / deg | 5cm/5deg | "
              "points | MB | mapping s |", "|---|---|---|---|---|---|---|---|"]
