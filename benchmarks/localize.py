@@ -89,8 +89,10 @@ def bench_size(size, args, device, rng):
         torch.cuda.synchronize()
     prepare_ms = 1e3 * (time.perf_counter() - start)
     match_times, pnp_times, cpu_times, inliers, shares = [], [], [], [], []
-    for index in range(args.queries + 1):  # the first query warms up
-        points, query, share = synthetic_query(xyz, descriptors, args.keypoints, rng)
+    # Queries are made before any timing: making one runs numpy matrix products, and OpenBLAS threads that
+    # spin after them would take the cores from the matcher (a real localizer runs no such products per query).
+    queries = [synthetic_query(xyz, descriptors, args.keypoints, rng) for _ in range(args.queries + 1)]
+    for index, (points, query, share) in enumerate(queries):  # the first query warms up
         query = query.to(device)
         start, cpu_start = time.perf_counter(), time.process_time()
         matches = match_descriptors(query, prepared)

@@ -6,10 +6,11 @@ float32 brute force, but no ``Q x M`` similarity matrix is ever held: the map is
 ``max_elements // Q`` rows, in two passes:
 
 1. every chunk's per-query maximum, from a fast product (bfloat16 on CPUs with AMX, else float32);
-2. in the chunks whose maximum can still be the best one, given a bound on the error of pass 1 (for
-   bfloat16: 3 * 2^-8 * |q| * max|m|), the rows that can be: the product again for those queries only, then
-   float32 dot products of the few candidate pairs. For a query with a clear best match that is one chunk
-   and one row; for ambiguous ones a few.
+2. in the blocks of chunks (``CPU_SEARCH_ROWS`` map rows on a CPU, one chunk on a GPU) whose maximum can
+   still be the best one, given a bound on the error of pass 1 (for bfloat16: 3 * 2^-8 * |q| * max|m|), the
+   rows that can be: the product again for those queries only, then float32 dot products of the few
+   candidate pairs. For a query with a clear best match that is one block and one row; for ambiguous ones
+   a few.
 
 Scores of the returned pairs are float32 dot products of the pairs themselves. With TF32 or reduced float32
 matmul precision enabled in torch, the float32 products inherit that precision.
@@ -21,11 +22,13 @@ from dataclasses import dataclass
 
 import torch
 
-CPU_MAX_ELEMENTS = 1 << 22
-"""Largest similarity block (query rows x map rows) held at once on a CPU: 8 MB in bfloat16, 16 MB in float32
-(2048 map rows for 2048 keypoints, which measured fastest here: the block stays in cache)."""
+CPU_MAX_ELEMENTS = 1 << 20
+"""Screening block (query rows x map rows) on a CPU: 2 MB in bfloat16, 4 MB in float32 (512 map rows for 2048
+keypoints, which measured fastest here: the block stays in a core's cache)."""
 CUDA_MAX_ELEMENTS = 1 << 26
 """On a GPU: 256 MB in float32 (fewer, larger chunks)."""
+CPU_SEARCH_ROWS = 2048
+"""Map rows per block of the second pass on a CPU (whole screening chunks): fewer, larger products."""
 
 _BF16_UNIT_ROUNDOFF = 2.0**-8
 _FP32_UNIT_ROUNDOFF = 2.0**-24
@@ -100,24 +103,25 @@ def _chunk_maxima(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pass 1: per chunk and query, an upper and a lower bound of the chunk's best score, ``(C, Q)`` each.
 
-    In bfloat16 the maximum is taken over the raw 16-bit patterns (a fast integer reduction): exact for the
+    Each block is ``query @ chunk.T`` (queries as rows), so every maximum reduces along contiguous memory. In
+    bfloat16 the maximum is taken over the raw 16-bit patterns (a fast integer reduction): exact for the
     non-negative scores; a chunk whose scores are all negative gets upper bound 0 and lower bound -inf.
     """
     low = map_rows.dtype == torch.bfloat16
     num_map = len(map_rows)
     num_chunks = -(-num_map // chunk)
-    block = torch.empty(min(chunk, num_map), len(query), dtype=map_rows.dtype, device=query.device)
+    block = torch.empty(len(query), min(chunk, num_map), dtype=map_rows.dtype, device=query.device)
     maxima = torch.empty(
         num_chunks, len(query), dtype=torch.int16 if low else torch.float32, device=query.device
     )
     for index in range(num_chunks):
         start = index * chunk
-        out = block[: min(chunk, num_map - start)]
-        torch.matmul(map_rows[start : start + chunk], query.T, out=out)
+        out = block[:, : min(chunk, num_map - start)]
+        torch.matmul(query, map_rows[start : start + chunk].T, out=out)
         if low:
-            torch.amax(out.view(torch.int16), dim=0, out=maxima[index])
+            torch.amax(out.view(torch.int16), dim=1, out=maxima[index])
         else:
-            torch.amax(out, dim=0, out=maxima[index])
+            torch.amax(out, dim=1, out=maxima[index])
     if not low:
         return maxima, maxima
     positive = maxima >= 0
@@ -127,14 +131,23 @@ def _chunk_maxima(
     return upper, lower
 
 
+def _bucket_size(count: int) -> int:
+    """The smallest of 16, 24, 32, 48, 64, 96, ... (powers of two and their 1.5 multiples) >= count."""
+    size = 16
+    while size < count:
+        size = size * 3 // 2 if size & (size - 1) == 0 else size * 4 // 3
+    return size
+
+
 def _nearest(
-    query: torch.Tensor, prepared: MapDescriptors, threshold: float, chunk: int
+    query: torch.Tensor, prepared: MapDescriptors, threshold: float, chunk: int, search_rows: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Exact float32 nearest map row of every query row that scores > threshold: (query, map, score).
 
     If ``e`` bounds the screening error of one score and ``b`` is the best screening score of a query, its
     float32 best scores >= b - e, so its screening score is >= b - 2e (and > threshold - e to count): only rows
-    above that floor are candidates, and only chunks whose maximum reaches it are searched again.
+    above that floor are candidates, and only blocks (of ``search_rows`` map rows, rounded up to whole chunks)
+    whose maximum reaches it are searched again.
     """
     screen_map = prepared.low if prepared.low is not None else prepared.descriptors
     screen_query = query.to(screen_map.dtype)
@@ -142,7 +155,13 @@ def _nearest(
     unit = 3 * _BF16_UNIT_ROUNDOFF if prepared.low is not None else _float32_error(query.device)
     error = unit * prepared.max_norm * torch.linalg.vector_norm(query, dim=1)
     floor = torch.maximum(lower.amax(dim=0) - 2 * error, threshold - error)
-    chunk_ids, query_ids = (upper >= floor).nonzero(as_tuple=True)
+    # Pass 2 works on blocks of `group` chunks: fewer, larger products than per chunk.
+    group = max(1, search_rows // chunk)
+    rows_per_block = group * chunk
+    num_blocks = -(-len(upper) // group)
+    upper = torch.nn.functional.pad(upper, (0, 0, 0, num_blocks * group - len(upper)))
+    upper = upper.view(num_blocks, group, -1).amax(dim=1)
+    block_ids, query_ids = (upper >= floor).nonzero(as_tuple=True)
     # The floor in the screening dtype, rounded down (bfloat16: lowered by 2^-7 relative, then rounded).
     # Against a non-negative bfloat16 floor, comparing the 16-bit patterns as integers is exact and faster.
     bit_compare = False
@@ -153,9 +172,9 @@ def _nearest(
             floor_low = floor_low.view(torch.int16)
     else:
         floor_low = floor
-    # Pass 2: the rows above the floor in the chunks that reach it. nonzero() lists the (chunk, query) pairs
-    # chunk by chunk, so each chunk's queries are one contiguous run.
-    counts = torch.bincount(chunk_ids, minlength=len(upper)).tolist()
+    # Pass 2: the rows above the floor in the blocks that reach it. nonzero() lists the (block, query) pairs
+    # block by block, so each block's queries are one contiguous run.
+    counts = torch.bincount(block_ids, minlength=num_blocks).tolist()
     candidate_queries, candidate_rows = [query_ids[:0]], [query_ids[:0]]
     offset = 0
     for index, count in enumerate(counts):
@@ -163,11 +182,14 @@ def _nearest(
             continue
         queries = query_ids[offset : offset + count]
         offset += count
-        start = index * chunk
-        block = screen_map[start : start + chunk] @ screen_query[queries].T
+        start = index * rows_per_block
+        # Padded to a bucket size (repeating the last query) so that the matrix library meets few shapes:
+        # on CPU, oneDNN compiles a kernel per new shape (about 1 ms each, more than the product itself).
+        padded = torch.cat([queries, queries[-1:].expand(_bucket_size(count) - count)])
+        block = (screen_query[padded] @ screen_map[start : start + rows_per_block].T)[:count]
         if bit_compare:
             block = block.view(torch.int16)
-        rows, columns = (block >= floor_low[queries]).nonzero(as_tuple=True)
+        columns, rows = (block >= floor_low[queries, None]).nonzero(as_tuple=True)
         candidate_queries.append(queries[columns])
         candidate_rows.append(rows + start)
     queries = torch.cat(candidate_queries)
@@ -227,7 +249,8 @@ def match_descriptors(
     chunk = int(chunk) if chunk is not None else max(1, max_elements // len(query))
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 map rows, got {chunk}")
-    query_idx, map_idx, scores = _nearest(query, map_descriptors, float(threshold), chunk)
+    search_rows = chunk if map_rows.device.type == "cuda" else CPU_SEARCH_ROWS
+    query_idx, map_idx, scores = _nearest(query, map_descriptors, float(threshold), chunk, search_rows)
     if mutual and len(map_idx):
         unique_rows, inverse = torch.unique(map_idx, return_inverse=True)
         best_query = _best_queries(query, map_rows[unique_rows], max_elements)

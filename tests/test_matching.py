@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.matching import many_to_one_count, match_descriptors, prepare_map
+from gsff_plugin.matching import CPU_SEARCH_ROWS, _bucket_size, many_to_one_count, match_descriptors, prepare_map
 
 PREFILTERS = ["float32", "bfloat16"]
 
@@ -53,6 +53,29 @@ def test_random_descriptors_match_the_brute_force(prefilter, chunk, mutual, thre
         prefilter=prefilter,
     )
     check(matches, brute_force(query, map_rows, threshold, mutual))
+
+
+@pytest.mark.parametrize("prefilter", PREFILTERS)
+@pytest.mark.parametrize("chunk", [5, 512, None])
+def test_maps_of_several_search_blocks_match_the_brute_force(prefilter, chunk):
+    """A map of 2.5 second-pass blocks; the queries' best rows sit on and beside the block boundaries."""
+    rng = np.random.default_rng(7)
+    num_map = 5 * CPU_SEARCH_ROWS // 2
+    map_rows = unit_rows(rng, num_map, 16)
+    block = CPU_SEARCH_ROWS
+    edges = np.array([0, block - 1, block, 2 * block - 1, 2 * block, num_map - 1])
+    targets = np.concatenate([edges, rng.integers(0, num_map, 30)])
+    copies = map_rows[targets] + 0.2 * rng.normal(size=(len(targets), 16)).astype(np.float32)
+    query = np.concatenate([copies / np.linalg.norm(copies, axis=1, keepdims=True), unit_rows(rng, 60, 16)])
+    matches = match_descriptors(torch.from_numpy(query), torch.from_numpy(map_rows), chunk=chunk, prefilter=prefilter)
+    check(matches, brute_force(query, map_rows, 0.0, False))
+
+
+def test_bucket_sizes_cover_every_count_with_few_shapes():
+    sizes = [_bucket_size(count) for count in range(1, 5000)]
+    assert all(size >= count for count, size in zip(range(1, 5000), sizes, strict=True))
+    assert all(size <= max(16, 1.5 * count) for count, size in zip(range(1, 5000), sizes, strict=True))
+    assert sorted(set(sizes))[:6] == [16, 24, 32, 48, 64, 96] and len(set(sizes)) == 18
 
 
 @pytest.mark.parametrize("prefilter", PREFILTERS)
