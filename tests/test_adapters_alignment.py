@@ -9,12 +9,12 @@ import pytest
 import torch
 from gsff_plugin.adapters import check_alignment, load_gaussians, load_views, similarity_transform
 from gsff_plugin.adapters.alignment import visible_mask
+from shared_data import SNOWMIKU_COLMAP as SNOWMIKU
 
 from gsff_plugin import logger
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.views import View
 
-SNOWMIKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "snowmiku_colmap"
 needs_snowmiku = pytest.mark.skipif(not SNOWMIKU.is_dir(), reason=f"{SNOWMIKU} is absent")
 
 

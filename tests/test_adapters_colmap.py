@@ -17,18 +17,10 @@ from gsff_plugin.adapters import (
     write_colmap_model,
 )
 from gsff_plugin.adapters.images import undistortion_maps
+from shared_data import LUND, SNOWMIKU, SNOWMIKU_COLMAP, needs_lund, needs_snowmiku
 
 from gsff_plugin.errors import InputFileError, NameMismatchError, OutputExistsError, UnsupportedCameraError
 from gsff_plugin.views import View
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-LUND = DATA / "lund_door"
-SNOWMIKU = DATA / "snowmiku"
-SNOWMIKU_COLMAP = DATA / "snowmiku_colmap"
-needs_lund = pytest.mark.skipif(not LUND.is_dir(), reason=f"{LUND} is absent")
-needs_snowmiku = pytest.mark.skipif(
-    not (SNOWMIKU.is_dir() and SNOWMIKU_COLMAP.is_dir()), reason=f"{SNOWMIKU} or {SNOWMIKU_COLMAP} is absent"
-)
 
 
 def quaternion_matrix(qw, qx, qy, qz) -> np.ndarray:

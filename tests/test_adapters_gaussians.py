@@ -11,11 +11,11 @@ import pytest
 import torch
 from gsff_plugin.adapters import load_gaussians, read_ply, write_ply
 from gsff_plugin.adapters.ply import NERFSTUDIO_COMMENT
+from shared_data import DATA
 
 from gsff_plugin.errors import InputFileError, InvalidGaussiansError
 from gsff_plugin.gaussians import Gaussians, matrix_to_quaternion
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 FIXTURE = DATA / "fixtures" / "inria_3dgs_9k.ply"
 needs_fixture = pytest.mark.skipif(not FIXTURE.is_file(), reason=f"{FIXTURE} is absent")
 FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh")

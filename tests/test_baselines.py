@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shared_data import REAL as DATA
 
 from gsff_plugin.baselines import map_from_selection, nn_upsample, projection_hits, select_projection_average
 from gsff_plugin.baselines.nn_upsampling import neighbour_indices, select_nn_upsampled
@@ -23,7 +24,6 @@ from gsff_plugin.features import Keypoints
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.views import View
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 LUND = DATA / "lund_door"
 W, H, F = 64, 48, 50.0
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])

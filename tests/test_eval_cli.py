@@ -5,12 +5,11 @@ import json
 from pathlib import Path
 
 import pytest
+from shared_data import PGT_7SCENES as PGT
+from shared_data import needs_pgt
 
 from gsff_plugin import logger
 from gsff_plugin.cli import main
-
-PGT = Path(__file__).resolve().parents[2] / "shared" / "data" / "pgt_7scenes"
-needs_pgt = pytest.mark.skipif(not PGT.is_dir(), reason="../shared/data/pgt_7scenes is absent")
 
 
 def write(path: Path, lines: list[str]) -> Path:

@@ -8,11 +8,10 @@ import numpy as np
 import pycolmap
 import pytest
 from gsff_plugin.eval import metrics, readers
+from shared_data import PGT_7SCENES as PGT
+from shared_data import needs_pgt
 
 from gsff_plugin.errors import NameMismatchError
-
-PGT = Path(__file__).resolve().parents[2] / "shared" / "data" / "pgt_7scenes"
-needs_pgt = pytest.mark.skipif(not PGT.is_dir(), reason="../shared/data/pgt_7scenes is absent")
 
 
 def pose(R: np.ndarray, center: np.ndarray) -> np.ndarray:

@@ -16,11 +16,11 @@ import pycolmap
 import pytest
 from gsff_plugin.adapters.hloc_io import read_query_list
 from gsff_plugin.eval import cambridge, metrics, pipeline_common, readers, sevenscenes
+from shared_data import DATA
 
 from gsff_plugin.cli import main
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 STAIRS_SAMPLE = DATA / "real" / "7scenes_stairs_sample"
 DSLAM_PGT = DATA / "pgt_7scenes" / "pgt" / "dslam" / "7scenes"
 

@@ -1,7 +1,6 @@
 """Real-image scenes: Inria cameras.json poses, cameras.bin, hold-out, the prepared folders (lund_door,
 snowmiku_colmap), and points triangulated on distorted snowmiku photos against the original SfM points."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,17 +17,9 @@ from gsff_plugin.adapters.real_scenes import (
     snowmiku_camera,
     write_model,
 )
+from shared_data import LUND, SNOWMIKU, SNOWMIKU_COLMAP, needs_lund, needs_snowmiku
 
 from gsff_plugin.errors import InputFileError, NameMismatchError
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-LUND = DATA / "lund_door"
-SNOWMIKU = DATA / "snowmiku"
-SNOWMIKU_COLMAP = DATA / "snowmiku_colmap"
-needs_lund = pytest.mark.skipif(not LUND.is_dir(), reason=f"{LUND} is absent")
-needs_snowmiku = pytest.mark.skipif(
-    not (SNOWMIKU.is_dir() and SNOWMIKU_COLMAP.is_dir()), reason=f"{SNOWMIKU} or {SNOWMIKU_COLMAP} is absent"
-)
 
 
 def model_poses(model_dir):
