@@ -261,6 +261,7 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         del gsff_map
     errors = compute_errors(gt, estimates)
     summary = summarize(errors)
+    kinds = {name: kind for scene in scenes for name, kind in query_kinds(scene).items()}
     return {
         "row": row, "median_t_cm": summary["median_t_cm"], "median_r_deg": summary["median_r_deg"],
         "recall": {key: summary["recall"][key] for key in RECALLS},
@@ -273,7 +274,22 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         "config": dataclasses.asdict(config) if config is not None else dataclasses.asdict(SfMConfig()),
         "keypoint_database_mb": float(np.mean(database)) if database else None,
         "queries": {n: [float(t), float(r)] for n, t, r in zip(errors.names, errors.t_err, errors.r_err, strict=True)},
+        "recall_5cm5deg_by_kind": recall_by_kind(errors, kinds),
     }
+
+
+def query_kinds(scene: SceneFiles) -> dict[str, str]:
+    """A synthetic scene's query name -> "between" | "away" | "close" (empty for real scenes)."""
+    info = scene.root / "synthetic.json"
+    return json.loads(info.read_text(encoding="utf-8"))["queries"] if info.is_file() else {}
+
+
+def recall_by_kind(errors, kinds: dict[str, str]) -> dict[str, float]:
+    """Share of each kind's queries within 5 cm / 5 deg (strict, as ``eval.metrics.recall``; a failure is not)."""
+    within = {name: bool(t < 0.05 and r < 5.0) for name, t, r in zip(errors.names, errors.t_err, errors.r_err,
+                                                                       strict=True)}
+    return {kind: float(np.mean([within[n] for n, k in kinds.items() if k == kind]))
+            for kind in sorted(set(kinds.values()))}
 
 
 HEADER = ("| method | median cm / deg | 1cm/1deg | 5cm/5deg | 25cm/2deg | points | MB | mapping s | ms/query "
@@ -326,6 +342,10 @@ def targets_section(results: dict[str, list[dict]]) -> str:
             low = [LABELS[r] for r, e in by_row.items() if e["recall"]["5cm5deg"] < 0.95]
             lines.append(f"- {scene}: every method >= 95 % within 5cm/5deg: "
                          + ("yes" if not low else f"no ({', '.join(low)} below)"))
+            for row, entry in by_row.items():
+                kinds = ", ".join(f"{kind} {100 * share:.0f} %" for kind, share in
+                                  entry.get("recall_5cm5deg_by_kind", {}).items())
+                lines.append(f"  - {LABELS[row]} within 5cm/5deg by query kind: {kinds}")
         if {"split", "plug", "proj-avg"} <= set(by_row):
             s, p, a = (by_row[r]["median_t_cm"] for r in ("split", "plug", "proj-avg"))
             lines.append(f"- {scene}: median SplitGS {s:.2f} < PlugGS {p:.2f} < Projection+Average {a:.2f}: "
