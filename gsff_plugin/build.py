@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +20,55 @@ from . import __version__, logger
 from .config import BuildConfig
 from .devices import resolve_device
 from .errors import InputFileError, OutputExistsError
-from .features import get_extractor
+from .features import Extractor, get_extractor
 from .gsff_map import GSFFMap, Observations
-from .registration import register_descriptors
-from .sampling import select_map_gaussians
+from .registration import LoadImageFn, register_descriptors
+from .sampling import Selection, select_map_gaussians
 from .views import View
+
+
+def map_from_selection(
+    selection: Selection,
+    views: Sequence[View],
+    extractor: Extractor,
+    load_image: LoadImageFn,
+    config: dict,
+    max_size: int,
+    sample_at: str = "argmax",
+) -> GSFFMap:
+    """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
+
+    ``config`` is the JSON-able configuration stored with the map; ``sample_at`` where registration samples
+    the features (``registration``); ``stats['timings']`` gets the selection's stage seconds plus
+    ``registration``.
+    """
+    clock = time.perf_counter()
+    descriptors = register_descriptors(
+        selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
+        means=selection.gaussians.means,
+    )
+    registration_seconds = time.perf_counter() - clock
+    sets = selection.weight_sets.to("cpu")
+    return GSFFMap(
+        xyz=selection.gaussians.means.double(),
+        descriptors=descriptors,
+        extractor=extractor.name,
+        max_size=max_size,
+        scores=sets.psi,
+        parent_ids=selection.parent_ids,
+        rgb=(selection.gaussians.rgb * 255).round().to(torch.uint8),
+        views=list(views),
+        observations=Observations.from_flat_pixels(
+            sets.offsets, sets.view_ids, sets.pixels, sets.weights, [v.width for v in views]
+        ),
+        config={**config, "package_version": __version__},
+        stats={
+            "counts": selection.counts,
+            "num_views": len(views),
+            "mean_weight_set_size": float(sets.counts.double().mean()) if len(sets) else 0.0,
+            "timings": {**selection.timings, "registration": registration_seconds},
+        },
+    )
 
 
 def build_map(
@@ -65,41 +110,20 @@ def build_map(
     input_seconds = time.perf_counter() - start
 
     selection = select_map_gaussians(gaussians, views, config)
-
-    clock = time.perf_counter()
-    descriptors = register_descriptors(
-        selection.weight_sets, extractor.describe, lambda view: load_image(view).to(device), views
+    gsff_map = map_from_selection(
+        selection, views, extractor, lambda view: load_image(view).to(device),
+        {**config.to_dict(), "device": device}, config.max_size, sample_at=config.sample_at,
     )
-    registration_seconds = time.perf_counter() - clock
-
-    sets = selection.weight_sets.to("cpu")
-    timings = {"inputs": input_seconds, **selection.timings, "registration": registration_seconds}
+    timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start
-    gsff_map = GSFFMap(
-        xyz=selection.gaussians.means.double(),
-        descriptors=descriptors,
-        extractor=config.extractor,
-        max_size=config.max_size,
-        scores=sets.psi,
-        parent_ids=selection.parent_ids,
-        rgb=(selection.gaussians.rgb * 255).round().to(torch.uint8),
-        views=views,
-        observations=Observations.from_flat_pixels(
-            sets.offsets, sets.view_ids, sets.pixels, sets.weights, [v.width for v in views]
-        ),
-        config={**config.to_dict(), "device": device, "package_version": __version__},
-        stats={
-            "inputs": {
-                "colmap_dir": str(colmap_dir), "images_dir": str(images_dir), "gaussians": str(gaussians_path),
-                "sha256": input_hashes(colmap_dir, gaussians_path),
-            },
-            "counts": selection.counts,
-            "num_views": len(views),
-            "mean_weight_set_size": float(sets.counts.double().mean()) if len(sets) else 0.0,
-            "alignment": dataclasses.asdict(alignment),
-            "timings": timings,
-            "total_seconds": mapping_seconds,
+    gsff_map.stats.update(
+        inputs={
+            "colmap_dir": str(colmap_dir), "images_dir": str(images_dir), "gaussians": str(gaussians_path),
+            "sha256": input_hashes(colmap_dir, gaussians_path),
         },
+        alignment=dataclasses.asdict(alignment),
+        timings=timings,
+        total_seconds=mapping_seconds,
     )
     write_map(gsff_map, out_dir, overwrite=overwrite)
     logger.info(

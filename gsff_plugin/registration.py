@@ -3,7 +3,13 @@
 z_n = sum over (i, j*) in P_n of softmax(W_n)_i * f_ij*, with f_ij* the L2-normalised feature of view i at
 the argmax pixel j* (sampled at its centre (x + 0.5, y + 0.5), COLMAP convention), softmax over the raw
 weights of W_n (temperature 1), and z_n stored L2-normalised. Every view's image is loaded and described
-once, at all the pixels the selected Gaussians need in it.
+once, at all the points the selected Gaussians need in it.
+
+Where the feature is sampled (``sample_at``): "argmax" is the paper's pixel j*; "centre" samples view i at the
+sub-pixel projection of the Gaussian's centre (the 3D point the map stores), with the same views and
+coefficients. The argmax pixel lies up to a few pixels off that projection (on ``snowmiku_colmap``: median
+0.7 px, 90th percentile 2.5 px), so "centre" describes the image where the map point is; the localizer's
+refinement (``localize.LocalizerConfig.refine_iterations``) relies on that.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
 LoadImageFn = Callable[[View], torch.Tensor]
 """View -> its image (3, height, width) at the working resolution."""
+SAMPLE_AT = ("argmax", "centre")
 
 
 def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:
@@ -34,14 +41,33 @@ def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:
     return exp / torch.zeros_like(row_max).index_add_(0, rows, exp)[rows]
 
 
+def projected_centres(means: torch.Tensor, view: View) -> torch.Tensor:
+    """(P, 2) float32 COLMAP pixel coordinates of world points ``means (P, 3)`` in ``view`` (its pinhole K)."""
+    cam_from_world = torch.as_tensor(view.cam_from_world, dtype=torch.float64, device=means.device)
+    K = torch.as_tensor(view.K, dtype=torch.float64, device=means.device)
+    in_camera = means.double() @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    pixels = in_camera @ K.T
+    return (pixels[:, :2] / pixels[:, 2:].clamp(min=1e-12)).float()
+
+
 def register_descriptors(
-    weight_sets: WeightSets, describe_fn: DescribeFn, load_image_fn: LoadImageFn, views: Sequence[View]
+    weight_sets: WeightSets,
+    describe_fn: DescribeFn,
+    load_image_fn: LoadImageFn,
+    views: Sequence[View],
+    sample_at: str = "argmax",
+    means: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """(M, D) float32 L2-normalised descriptors of the M Gaussians of ``weight_sets``.
 
     ``views``: the list whose positions the weight sets' view ids are; views that no entry uses are not
-    loaded. The result is on the weight sets' device.
+    loaded. ``sample_at`` "argmax" or "centre" (module docstring); "centre" needs ``means (M, 3)``, the
+    Gaussians' world centres. The result is on the weight sets' device.
     """
+    if sample_at not in SAMPLE_AT:
+        raise ValueError(f"register_descriptors: sample_at must be one of {SAMPLE_AT}, got {sample_at!r}")
+    if sample_at == "centre" and (means is None or len(means) != len(weight_sets)):
+        raise ValueError("register_descriptors: sample_at='centre' needs the (M, 3) means of the M Gaussians")
     if weight_sets.num_entries == 0:
         raise ValueError("register_descriptors: the weight sets have no entries; nothing to describe")
     device = weight_sets.device
@@ -64,8 +90,11 @@ def register_descriptors(
                 f"{view.image_path}: image of shape {tuple(image.shape)}, expected (3, {view.height}, {view.width}) "
                 "at the working resolution of the map; load it resized to the view's width and height"
             )
-        pixels = weight_sets.pixels[entries].long()
-        points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5
+        if sample_at == "centre":
+            points = projected_centres(means[rows[entries]].to(device), view)
+        else:
+            pixels = weight_sets.pixels[entries].long()
+            points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5
         features = F.normalize(describe_fn(image, points).to(device, torch.float32), dim=1)
         if descriptors is None:
             descriptors = torch.zeros(len(weight_sets), features.shape[1], device=device)

@@ -85,3 +85,37 @@ def test_wrong_image_size_is_a_clear_error():
     sets = aggregate_hits(1, [(0, hits([0], [0.5], [3]))])
     with pytest.raises(InputFileError, match="v0.png.*working resolution"):
         register_descriptors(sets, describe, lambda v: torch.zeros(3, HEIGHT + 1, WIDTH), [view("v0")])
+
+
+def test_centre_sampling_describes_each_view_at_the_projected_centre():
+    """Two Gaussians seen in two views with their own K and pose: the describe points are K (R X + t) / z."""
+    K0 = np.array([[4.0, 0, 4.0], [0, 4.0, 3.0], [0, 0, 1]])
+    K1 = np.array([[2.0, 0, 3.5], [0, 3.0, 2.5], [0, 0, 1]])
+    pose1 = np.eye(4)
+    pose1[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 degrees about z
+    pose1[:3, 3] = [0.5, 0.0, 1.0]
+    views = [View("v0", Path("/images/v0.png"), K0, np.eye(4), WIDTH, HEIGHT),
+             View("v1", Path("/images/v1.png"), K1, pose1, WIDTH, HEIGHT)]
+    means = torch.tensor([[0.25, -0.5, 2.0], [-1.0, 0.25, 1.0]], dtype=torch.float64)
+    sets = aggregate_hits(2, [(0, hits([0, 1], [0.3, 0.6], [0, 1])), (1, hits([0], [0.8], [5]))])
+    described = []
+
+    def describe_recorded(image, points):
+        described.append(points.tolist())
+        return describe(image, points)
+
+    z = register_descriptors(sets, describe_recorded, load_image, views, sample_at="centre", means=means)
+
+    # View 0 (identity pose): (4*0.25/2 + 4, 4*-0.5/2 + 3) = (4.5, 2.0); (4*-1/1 + 4, 4*0.25/1 + 3) = (0, 4).
+    # View 1: R X + t = (0.5 + 0.5, 0.25, 3.0) -> (2*1/3 + 3.5, 3*0.25/3 + 2.5) = (4.1667, 2.75).
+    np.testing.assert_allclose(described[0], [[4.5, 2.0], [0.0, 4.0]], atol=1e-6)
+    np.testing.assert_allclose(described[1], [[2 / 3 + 3.5, 2.75]], atol=1e-6)
+    weights = [0.3, 0.8]
+    soft = [math.exp(w) / sum(math.exp(u) for u in weights) for w in weights]
+    features = [unit([4.5, 2.0, 1, 1]), unit([2 / 3 + 3.5, 2.75, 2, 1])]
+    expected = unit([sum(s * f[d] for s, f in zip(soft, features, strict=True)) for d in range(4)])
+    torch.testing.assert_close(z[0], torch.tensor(expected))
+    with pytest.raises(ValueError, match="means"):
+        register_descriptors(sets, describe, load_image, views, sample_at="centre")
+    with pytest.raises(ValueError, match="sample_at"):
+        register_descriptors(sets, describe, load_image, views, sample_at="corner")

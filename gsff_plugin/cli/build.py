@@ -25,6 +25,9 @@ def register(subparsers) -> None:
     parser.add_argument("--anchors", type=int, help="sampling anchors (plug 16384, split 32768)")
     parser.add_argument("--k", type=int, help="Gaussians per anchor group (32)")
     parser.add_argument("--seed", type=int, help="seed of the anchor draw (0)")
+    parser.add_argument("--sample-at", choices=["centre", "argmax"],
+                        help="where each view's feature is sampled: the projected Gaussian centre or the paper's "
+                             "argmax pixel")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
     parser.set_defaults(func=run)
 
@@ -35,6 +38,6 @@ def run(args) -> int:
     build_map(
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
-        anchors=args.anchors, k=args.k, seed=args.seed,
+        anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
     )
     return 0
