@@ -1,4 +1,7 @@
-"""Localization of query images against a GSFF map: keypoints, direct 2D-3D matching, pycolmap absolute pose.
+"""Localization of query images against a GSFF map: keypoints, direct 2D-3D matching, pycolmap absolute pose,
+then (``refine_iterations``) dense refinement: the map points are looked for in the query's dense descriptor map
+around their projections under the pose, and the pose is estimated again from those correspondences
+(``gsff_plugin.refinement``; needs an extractor with dense descriptors, DISK).
 
 ``localize_image`` handles one query with the map already loaded (for applications); ``localize`` runs a batch
 from an hloc query list and writes hloc results, per-query JSON-lines statistics and a summary. A query that
@@ -30,11 +33,20 @@ REFERENCE_EDGE = 640
 """Longest image edge (px) at which ``ransac_max_error`` is given; it is scaled with the working resolution."""
 
 MIN_MATCHES = 4
+REFINE_MIN_TRIALS = 100
+"""RANSAC trials of a refinement round: its correspondences are mostly inliers, so few trials reach the confidence."""
+REFINE_MIN_INLIERS = 50
+"""A refinement round whose pose has fewer inliers is dropped (the pose before it is kept)."""
 
 
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """Query-side settings (STDLoc's, see REFERENCE.md). ``ransac_max_error`` is in px at a 640 px longest edge."""
+    """Query-side settings: STDLoc's for matching and the first pose (see REFERENCE.md), then the refinement.
+
+    ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
+    resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
+    ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
+    """
 
     num_keypoints: int = 2048
     match_threshold: float = 0.0
@@ -44,13 +56,20 @@ class LocalizerConfig:
     max_trials: int = 100000
     confidence: float = 0.99999
     seed: int = 0
+    refine_iterations: int = 2
+    refine_radius: int = 2
+    refine_min_score: float = 0.75
+    refine_max_error: float = 2.0
 
     @staticmethod
     def preset(name: str, **overrides) -> LocalizerConfig:
-        """``default`` (STDLoc's accurate setting) or ``fast`` (threshold 0.5, 100..1000 RANSAC trials)."""
+        """``default`` (STDLoc's accurate setting, then 2 rounds of dense refinement), ``sparse`` (the same without
+        refinement: STDLoc's sparse stage alone) or ``fast`` (threshold 0.5, 100..1000 RANSAC trials, no
+        refinement)."""
         presets = {
             "default": LocalizerConfig(),
-            "fast": LocalizerConfig(match_threshold=0.5, min_trials=100, max_trials=1000),
+            "sparse": LocalizerConfig(refine_iterations=0),
+            "fast": LocalizerConfig(match_threshold=0.5, min_trials=100, max_trials=1000, refine_iterations=0),
         }
         if name not in presets:
             raise ValueError(f"unknown localizer preset {name!r}; choose one of {sorted(presets)}")
@@ -68,10 +87,13 @@ class LocalizationResult:
     num_matches: int = 0
     num_many_to_one: int = 0
     num_inliers: int = 0
+    num_refined: int = 0
+    num_refined_inliers: int = 0
     reason: str = ""
     extract_ms: float = 0.0
     match_ms: float = 0.0
     pnp_ms: float = 0.0
+    refine_ms: float = 0.0
 
     def stats(self) -> dict:
         """The JSON-lines record (everything but the pose)."""
@@ -151,7 +173,37 @@ def localize_image(
     result.success = True
     result.cam_from_world = estimate.cam_from_world
     result.num_inliers = int(estimate.num_inliers)
+    if config.refine_iterations > 0 and keypoints.dense is not None:
+        start = time.perf_counter()
+        _refine(result, gsff_map, keypoints.dense, map_descriptors.descriptors, camera, config)
+        result.refine_ms = 1e3 * (time.perf_counter() - start)
     return result
+
+
+def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, map_descriptors: torch.Tensor,
+            camera, config: LocalizerConfig) -> None:
+    """Rounds of dense refinement of ``result``'s pose, in place; a round that fails keeps the pose before it."""
+    from .adapters.pose import estimate_pose
+    from .refinement import refine_correspondences
+
+    for _ in range(config.refine_iterations):
+        refined = refine_correspondences(
+            dense, gsff_map.xyz, map_descriptors, camera, result.cam_from_world,
+            radius=config.refine_radius, min_score=config.refine_min_score,
+        )
+        if len(refined) < REFINE_MIN_INLIERS:
+            return
+        estimate = estimate_pose(
+            refined.points2d, gsff_map.xyz[refined.map_idx], camera,
+            max_error=config.refine_max_error * max(camera.width, camera.height) / REFERENCE_EDGE,
+            min_trials=REFINE_MIN_TRIALS, max_trials=config.max_trials, confidence=config.confidence,
+            seed=config.seed,
+        )
+        if estimate is None or estimate.num_inliers < REFINE_MIN_INLIERS:
+            return
+        result.cam_from_world = estimate.cam_from_world
+        result.num_refined = len(refined)
+        result.num_refined_inliers = int(estimate.num_inliers)
 
 
 def localize(
@@ -173,6 +225,8 @@ def localize(
     gsff_map = GSFFMap.load(map_dir, with_tracks=False)
     if len(gsff_map) == 0:
         raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
+    if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
+        logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
     query_list = read_query_list(queries)
     images_dir = Path(images_dir)
     results = []
@@ -197,9 +251,11 @@ def localize(
     summary = summarize(results, config)
     atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
     logger.info(
-        "localized %d / %d queries; mean %.0f matches, %.0f inliers; %.0f ms extract, %.1f ms match, %.1f ms PnP",
+        "localized %d / %d queries; mean %.0f matches, %.0f inliers (%.0f after refinement); %.0f ms extract, "
+        "%.1f ms match, %.1f ms PnP, %.1f ms refinement",
         summary["num_localized"], summary["num_queries"], summary["mean_matches"], summary["mean_inliers"],
-        summary["mean_extract_ms"], summary["mean_match_ms"], summary["mean_pnp_ms"],
+        summary["mean_refined_inliers"], summary["mean_extract_ms"], summary["mean_match_ms"], summary["mean_pnp_ms"],
+        summary["mean_refine_ms"],
     )
     return results
 
@@ -226,6 +282,9 @@ def summarize(results: list[LocalizationResult], config: LocalizerConfig) -> dic
         "mean_extract_ms": mean("extract_ms"),
         "mean_match_ms": mean("match_ms"),
         "mean_pnp_ms": mean("pnp_ms"),
+        "mean_refined": mean("num_refined"),
+        "mean_refined_inliers": mean("num_refined_inliers"),
+        "mean_refine_ms": mean("refine_ms"),
         "config": dataclasses.asdict(config),
     }
 

@@ -1,9 +1,10 @@
 """Localization against maps whose 3D points come from exact geometry (no map builder involved).
 
-The map is made from the demo synthetic scene's training images: ALIKED keypoints back-projected through the
-analytic surface depth at their pixel, with their own descriptors. Queries (rendered at novel poses, degraded)
-must come back within 5 cm / 5 deg of the exact pose: this checks the resize, camera rescaling, pixel
-convention, matching and PnP of ``localize_image`` / ``localize`` end to end.
+The map is made from the demo synthetic scene's training images: the default extractor's keypoints
+back-projected through the analytic surface depth at their pixel, with their own descriptors. Queries
+(rendered at novel poses, degraded) must come back within 5 cm / 5 deg of the exact pose: this checks the
+resize, camera rescaling, pixel convention, matching, PnP and refinement of ``localize_image`` / ``localize``
+end to end.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from gsff_plugin.eval.metrics import compute_errors
 from gsff_plugin.errors import MapFormatError
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap, Observations
-from gsff_plugin.localize import LocalizerConfig, localize, localize_image, stats_paths
+from gsff_plugin.localize import LocalizationResult, LocalizerConfig, _refine, localize, localize_image, stats_paths
 
 
 @pytest.fixture(scope="module")
@@ -75,6 +76,43 @@ def test_queries_localize_within_5cm_5deg(scene, geometric_map):
         assert t_err < 0.05 and r_err < 5.0, (view.name, t_err, r_err)
         assert 0 < result.num_inliers <= result.num_matches <= result.num_keypoints
         assert 0 <= result.num_many_to_one <= result.num_matches
+
+
+def rotation_about(axis, degrees: float) -> np.ndarray:
+    """Rodrigues' formula: rotation by ``degrees`` about the unit ``axis``."""
+    axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    cross = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    angle = np.radians(degrees)
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def test_dense_refinement_brings_a_perturbed_pose_back(scene, geometric_map):
+    """A training image as the query, against the map of its own keypoints at their exact 3D points: at the
+    exact pose each point's descriptor reappears at its projection. From that pose turned by 0.04 deg and
+    moved by 2.5 mm (projections 1 to 1.7 px off at 640x480), two rounds of refinement come back within 1 mm /
+    0.01 deg, several times nearer than they started. (Other views' points would not do as an oracle: the
+    rendered texture drifts with the viewpoint, here by a quarter pixel on average, which moves their best
+    matches; it bounds any method at 1 to 2 cm on these scenes.)"""
+    extractor = get_extractor(DEFAULT_EXTRACTOR, "cpu")
+    assert extractor.has_dense_descriptors
+    for index in (0, 5):
+        own = np.asarray(geometric_map.observations.view_ids) == index
+        own_map = GSFFMap(xyz=geometric_map.xyz[own], descriptors=geometric_map.descriptors[own],
+                          extractor=DEFAULT_EXTRACTOR, max_size=geometric_map.max_size)
+        descriptors = own_map.descriptors_on("cpu").descriptors
+        view, image = scene.train_views[index], scene.train_images[index]
+        keypoints = extractor.detect(image)
+        assert keypoints.dense.shape == (view.height, view.width, extractor.dim)
+        perturbed = view.cam_from_world.copy()
+        perturbed[:3, :3] = rotation_about([1, 2, 3], 0.04) @ perturbed[:3, :3]
+        perturbed[:3, 3] += [0.0015, -0.002, 0.0]
+        result = LocalizationResult(name=view.name, success=True, cam_from_world=perturbed)
+        start_t, start_r = errors_of(view, result)
+        _refine(result, own_map, keypoints.dense, descriptors, pinhole_camera(view), LocalizerConfig())
+        t_err, r_err = errors_of(view, result)
+        assert result.num_refined_inliers >= 50 and result.num_refined >= result.num_refined_inliers
+        assert t_err < 0.001 and r_err < 0.01, (view.name, start_t, start_r, t_err, r_err)
+        assert t_err < start_t / 3 and r_err < start_r / 3
 
 
 def test_query_at_twice_the_resolution_is_rescaled_not_misread(scene, geometric_map):

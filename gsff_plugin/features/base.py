@@ -27,11 +27,14 @@ class Keypoints:
 
     ``points (M, 2)`` float32 COLMAP pixel coordinates (x, y); ``descriptors (M, D)`` float32 L2-normalised;
     ``scores (M,)`` float32 detector scores (larger is better; the scale depends on the network).
+    ``dense (H, W, D)`` float32 L2-normalised, channels last: the descriptor at every pixel centre of the
+    image, from extractors whose network makes one (DISK; None otherwise); the localizer's refinement uses it.
     """
 
     points: torch.Tensor
     descriptors: torch.Tensor
     scores: torch.Tensor
+    dense: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -40,11 +43,13 @@ class Keypoints:
 class Extractor(ABC):
     """A local-feature network wrapped for the map builder (``describe``) and the localizer (``detect``).
 
-    Subclasses set ``name`` (the registry name) and ``dim`` (descriptor length) and implement the two methods.
+    Subclasses set ``name`` (the registry name) and ``dim`` (descriptor length) and implement the two methods;
+    ``has_dense_descriptors`` says whether ``detect`` fills ``Keypoints.dense``.
     """
 
     name: str
     dim: int
+    has_dense_descriptors: bool = False
 
     def __init__(self, device: torch.device) -> None:
         self.device = torch.device(device)
@@ -91,13 +96,16 @@ class Extractor(ABC):
         return torch.minimum(torch.maximum(points, low), high)
 
 
-def sort_by_score(points: torch.Tensor, descriptors: torch.Tensor, scores: torch.Tensor) -> Keypoints:
+def sort_by_score(
+    points: torch.Tensor, descriptors: torch.Tensor, scores: torch.Tensor, dense: torch.Tensor | None = None
+) -> Keypoints:
     """Keypoints in decreasing score order (stable, so equal scores keep the network's order)."""
     order = torch.sort(scores, descending=True, stable=True).indices
     return Keypoints(
         points=points[order].float().contiguous(),
         descriptors=descriptors[order].float().contiguous(),
         scores=scores[order].float().contiguous(),
+        dense=dense,
     )
 
 

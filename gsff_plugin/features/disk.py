@@ -25,6 +25,7 @@ class DiskExtractor(Extractor):
 
     name = "disk"
     dim = 128
+    has_dense_descriptors = True
 
     def __init__(self, device: torch.device) -> None:
         super().__init__(device)
@@ -66,4 +67,5 @@ class DiskExtractor(Extractor):
                 heatmap, n=count, window_size=NMS_WINDOW, score_threshold=DETECTION_THRESHOLD
             )[0]
             features = keypoints.merge_with_descriptors(descriptors[0])
-        return sort_by_score(features.keypoints + 0.5, features.descriptors, features.detection_scores)
+            dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous()
+        return sort_by_score(features.keypoints + 0.5, features.descriptors, features.detection_scores, dense)

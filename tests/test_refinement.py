@@ -1,0 +1,86 @@
+"""Dense refinement (gsff_plugin.refinement) against closed-form peaks, and in the localizer."""
+
+import numpy as np
+import pycolmap
+import pytest
+import torch
+
+from gsff_plugin.refinement import project_points, refine_correspondences
+
+WIDTH, HEIGHT, FOCAL = 64, 48, 50.0
+SIGMA = 1.2
+
+
+def camera(model="SIMPLE_PINHOLE", params=None):
+    return pycolmap.Camera(model=model, width=WIDTH, height=HEIGHT,
+                           params=params if params is not None else [FOCAL, WIDTH / 2, HEIGHT / 2])
+
+
+def peaked_dense(peaks: np.ndarray, dim: int) -> torch.Tensor:
+    """(H, W, dim): point n's descriptor is e_n; channel n at a pixel centre is a Gaussian bump around peak n,
+    the last channel a constant. The cosine of e_n with the pixel is then a monotone function of its distance
+    to peak n, largest at the peak."""
+    ys, xs = np.mgrid[0:HEIGHT, 0:WIDTH] + 0.5
+    dense = np.zeros((HEIGHT, WIDTH, dim))
+    for n, (px, py) in enumerate(peaks):
+        dense[..., n] = np.exp(-((xs - px) ** 2 + (ys - py) ** 2) / (2 * SIGMA**2))
+    dense[..., -1] = 0.3
+    dense /= np.linalg.norm(dense, axis=2, keepdims=True)
+    return torch.from_numpy(dense).float()
+
+
+def test_projection_matches_pycolmap_with_distortion_and_skips_points_behind():
+    cam = camera("SIMPLE_RADIAL", [FOCAL, 31.0, 25.0, 0.05])
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, -0.2, 0.5]
+    xyz = np.array([[0.2, 0.1, 2.0], [0.0, 0.0, -1.0], [-0.3, 0.2, 1.5]])
+    pixels, ids = project_points(xyz, cam, pose)
+    assert ids.tolist() == [0, 2]
+    for row, index in zip(pixels, ids, strict=True):
+        expected = cam.img_from_cam(xyz[index] + pose[:3, 3])
+        np.testing.assert_allclose(row, np.asarray(expected).ravel(), atol=1e-9)
+
+
+def test_points_are_found_at_their_peaks_to_a_tenth_of_a_pixel():
+    rng = np.random.default_rng(0)
+    # Peaks well apart; the pose puts each point's projection 0.4 to 1.4 px off its peak.
+    peaks = np.array([[12.3, 10.8], [30.6, 20.2], [50.1, 35.7], [20.9, 38.4], [44.4, 12.6]])
+    projected = peaks + rng.uniform(0.4, 1.0, peaks.shape) * rng.choice([-1, 1], peaks.shape)
+    depth = rng.uniform(2.0, 5.0, len(peaks))
+    xyz = np.column_stack([(projected - [WIDTH / 2, HEIGHT / 2]) / FOCAL * depth[:, None], depth])
+    dense = peaked_dense(peaks, dim=8)
+    descriptors = torch.eye(8)[: len(peaks)]
+    refined = refine_correspondences(dense, xyz, descriptors, camera(), np.eye(4), radius=2, min_score=0.5)
+    assert refined.map_idx.tolist() == list(range(len(peaks)))
+    np.testing.assert_allclose(refined.points2d, peaks, atol=0.1)
+    # Without the parabola the answer would be the nearest pixel centre, up to 0.5 px off.
+    assert np.abs(np.floor(peaks) + 0.5 - peaks).max() > 0.3
+    assert (refined.scores > 0.9).all()
+
+
+def test_weak_cut_off_and_outside_points_are_dropped():
+    peaks = np.array([[20.5, 20.5], [40.5, 24.5], [10.5, 10.5]])
+    dense = peaked_dense(peaks, dim=6)
+    # Point 0 projects 1 px off its peak (kept); point 1 projects 4 px off (its maximum is cut off by a
+    # radius-2 window: dropped); point 2 projects at its peak but its descriptor scores at most 0.5
+    # (dropped by min_score 0.75); point 3 projects outside the image; point 4 is behind the camera.
+    projected = np.array([[21.5, 20.5], [44.5, 24.5], [10.5, 10.5], [70.0, 10.0], [30.0, 30.0]])
+    depth = np.array([3.0, 3.0, 3.0, 3.0, -3.0])
+    xyz = np.column_stack([(projected - [WIDTH / 2, HEIGHT / 2]) / FOCAL * depth[:, None], depth])
+    descriptors = torch.zeros(5, 6)
+    descriptors[0, 0] = descriptors[1, 1] = descriptors[3, 0] = descriptors[4, 0] = 1.0
+    descriptors[2, 2] = descriptors[2, 4] = 2**-0.5  # half on channel 2, half on an empty channel
+    refined = refine_correspondences(dense, xyz, descriptors, camera(), np.eye(4), radius=2, min_score=0.75)
+    assert refined.map_idx.tolist() == [0]
+    np.testing.assert_allclose(refined.points2d[0], peaks[0], atol=0.05)
+
+
+def test_bad_arguments_are_clear_errors():
+    dense = peaked_dense(np.array([[10.0, 10.0]]), dim=4)
+    with pytest.raises(ValueError, match="radius"):
+        refine_correspondences(dense, np.zeros((1, 3)), torch.eye(4)[:1], camera(), np.eye(4), radius=0)
+    with pytest.raises(ValueError, match="camera"):
+        small = pycolmap.Camera(model="SIMPLE_PINHOLE", width=32, height=24, params=[FOCAL, 16, 12])
+        refine_correspondences(dense, np.zeros((1, 3)), torch.eye(4)[:1], small, np.eye(4))
+    with pytest.raises(ValueError, match="descriptors"):
+        refine_correspondences(dense, np.zeros((2, 3)), torch.eye(4)[:1], camera(), np.eye(4))
