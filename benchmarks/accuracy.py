@@ -1,6 +1,8 @@
 """Accuracy benchmark: SplitGS-Loc against its ablations and a classic SfM map, on synthetic and real images.
 
-Rows (one extractor, one localizer and one RANSAC setting for all; ``LocalizerConfig()`` defaults):
+Rows (one extractor, one localizer and one RANSAC setting for all; by default the paper's setting: features
+sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer sparse``;
+``--features disk --sample-at centre --localizer default`` measures the project's defaults instead):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
 - Projection+Average (paper Table 3b): ``baselines.select_projection_average`` at PlugGS-Loc's anchor budget;
 - NN upsampling (paper Table 3b): ``baselines.select_nn_upsampled`` with anchors = SplitGS-Loc's map points / 4
@@ -160,7 +162,9 @@ def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
 
 def row_config(row: str, features: str, **overrides) -> BuildConfig:
     """The build configuration of a Gaussian row (the SfM row has its own ``SfMConfig``). NN upsampling without
-    an ``anchors`` override takes 3/4 of SplitGS-Loc's (the suite passes SplitGS-Loc's map points / 4)."""
+    an ``anchors`` override takes 3/4 of SplitGS-Loc's (the suite passes SplitGS-Loc's map points / 4).
+    Features are sampled at the paper's argmax pixels unless ``sample_at`` is overridden."""
+    overrides.setdefault("sample_at", "argmax")
     if row in ("split", "plug"):
         return BuildConfig.preset(row, extractor=features, **overrides)
     if row == "proj-avg":
@@ -380,7 +384,7 @@ def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfi
     done: dict[tuple, dict] = {}
     rows = []
     for series, row, values in sweep_configs():
-        config = row_config(row, args.features, **values)
+        config = row_config(row, args.features, **{"sample_at": args.sample_at, **values})
         key = (row, config)
         if key not in done:
             logger.info("sweep %s: %s %s", series, row, values)
@@ -432,16 +436,21 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--scenes", nargs="+", default=None, help="only these scene names of the suite")
+    parser.add_argument("--sample-at", choices=["argmax", "centre"], default="argmax",
+                        help="where registration samples the features (argmax: the paper's)")
+    parser.add_argument("--localizer", choices=["sparse", "default", "fast"], default="sparse",
+                        help="localizer preset (sparse: STDLoc's, no refinement)")
     args = parser.parse_args()
     logger.setLevel(logging.WARNING)
     suite = "quick" if args.quick else args.suite
     args.out = args.out or str(args.work / f"accuracy-{suite}{'-sweep' if args.sweep else ''}.md")
-    localizer = LocalizerConfig()
+    localizer = LocalizerConfig.preset(args.localizer)
     start = time.perf_counter()
     load = os.getloadavg()[0]
     specs = [s for s in SUITES[suite] if args.scenes is None or s.name in args.scenes]
     header = [f"## accuracy benchmark ({suite}{', sweep' if args.sweep else ''})", "",
-              f"Features {args.features} at 640 px for every row and query; localizer {localizer}; device "
+              f"Features {args.features} at 640 px for every row and query, sampled at {args.sample_at}; localizer "
+              f"{args.localizer} {localizer}; device "
               f"{args.device}; load average at start {load:.1f}.", ""]
     if args.sweep:
         body = run_sweep(next(s for s in specs if s.kind == "synthetic"), args, args.work, localizer)
@@ -454,7 +463,7 @@ def main() -> None:
             results[spec.name] = []
             for row in args.rows:
                 split = [e for e in results[spec.name] if e["row"] == "split"]
-                overrides = {}
+                overrides = {"sample_at": args.sample_at}
                 if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent
                     overrides["anchors"] = max(1, round(split[0]["map_points"] / 4))
                 config = None if row == "sfm" else row_config(row, args.features, **overrides)
