@@ -52,8 +52,8 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     seconds["build"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
-    logger.info("step 3/4: localizing the %d query images: keypoints, nearest map descriptor, pycolmap PnP "
-                "-> %s", len(scene.query_views), results_path)
+    logger.info("step 3/4: localizing the %d query images: keypoints, nearest map descriptor, pycolmap PnP, "
+                "dense refinement -> %s", len(scene.query_views), results_path)
     localize(map_dir, scene_dir / "queries_with_intrinsics.txt", scene_dir / "images", results_path, device=device)
     seconds["localize"] = time.perf_counter() - clock
 
