@@ -436,7 +436,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--scenes", nargs="+", default=None, help="only these scene names of the suite")
-    parser.add_argument("--sample-at", choices=["argmax", "centre"], default="argmax",
+    parser.add_argument("--sample-at", choices=["argmax", "centre", "auto"], default="argmax",
                         help="where registration samples the features (argmax: the paper's)")
     parser.add_argument("--localizer", choices=["sparse", "default", "fast"], default="sparse",
                         help="localizer preset (sparse: STDLoc's, no refinement)")

@@ -34,14 +34,16 @@ def map_from_selection(
     load_image: LoadImageFn,
     config: dict,
     max_size: int,
-    sample_at: str = "argmax",
+    sample_at: str = "auto",
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
-    ``config`` is the JSON-able configuration stored with the map; ``sample_at`` where registration samples
-    the features (``registration``); ``stats['timings']`` gets the selection's stage seconds plus
-    ``registration``.
+    ``config`` is the JSON-able configuration stored with the map, with ``sample_at`` as used; ``sample_at``:
+    where registration samples the features (``registration``; "auto": "centre" if the extractor has dense
+    descriptors, else "argmax"); ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
     """
+    if sample_at == "auto":
+        sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
     clock = time.perf_counter()
     descriptors = register_descriptors(
         selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
@@ -61,7 +63,7 @@ def map_from_selection(
         observations=Observations.from_flat_pixels(
             sets.offsets, sets.view_ids, sets.pixels, sets.weights, [v.width for v in views]
         ),
-        config={**config, "package_version": __version__},
+        config={**config, "sample_at": sample_at, "package_version": __version__},
         stats={
             "counts": selection.counts,
             "num_views": len(views),

@@ -35,8 +35,9 @@ class BuildConfig:
     - ``extractor``: feature extractor name (``gsff_plugin.features``).
     - ``backend``: rasterizer backend name (``gsff_plugin.raster``; "auto" picks by device).
     - ``sample_at``: where registration samples each view's feature: "centre" (the projection of the
-      Gaussian's centre, the map point; the default, which the localizer's dense refinement needs) or
-      "argmax" (the paper's argmax pixel); see ``registration`` and docs/RESULTS.md for the comparison.
+      Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
+      (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
+      whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
     """
 
     method: str = "split"
@@ -48,7 +49,7 @@ class BuildConfig:
     max_size: int = 640
     extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
-    sample_at: str = "centre"
+    sample_at: str = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -62,8 +63,10 @@ class BuildConfig:
                 raise InvalidConfigError(f"{name} = {value!r} must be a positive integer")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise InvalidConfigError(f"seed = {self.seed!r} must be an integer")
-        if self.sample_at not in SAMPLE_AT:
-            raise InvalidConfigError(f"sample_at = {self.sample_at!r} is unknown; use one of {', '.join(SAMPLE_AT)}")
+        if self.sample_at not in ("auto", *SAMPLE_AT):
+            raise InvalidConfigError(
+                f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
+            )
         for name in ("extractor", "backend"):
             value = getattr(self, name)
             if not isinstance(value, str) or not value:

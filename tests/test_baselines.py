@@ -132,6 +132,35 @@ def test_projection_average_uniform_mean_without_occlusion():
     assert pixel_of[(12, 1)] == pixel_of[(0, 1)]
 
 
+class DenseFakeExtractor(FakeExtractor):
+    """The same features, from an extractor that says it has dense descriptors (maps get refined)."""
+
+    has_dense_descriptors = True
+
+
+def test_auto_sampling_follows_the_extractor():
+    """sample_at 'auto': the argmax pixel centres for an extractor without dense descriptors, the projected
+    centres for one with them; the map's config records which."""
+    views = [look_view(f"v{i}", [0.4 * i, 0, 0]) for i in range(2)]
+    near = back_project(views[0], np.array([[10.3, 7.8], [30.6, 20.2]]), [2.0, 2.5])
+    gaussians = gaussians_at(near)
+    selection = select_projection_average(gaussians, views, BuildConfig(method="plug", anchors=100, k=1))
+    images = fake_image({v.name: i for i, v in enumerate(views)})
+    xyz = gaussians.means.double().numpy()
+    for extractor, expected in ((FakeExtractor(), "argmax"), (DenseFakeExtractor(), "centre")):
+        gsff_map = map_from_selection(selection, views, extractor, images, {}, 64)
+        assert gsff_map.config["sample_at"] == expected
+        for row, gaussian in enumerate(selection.input_ids.tolist()):
+            features = []
+            for index, view in enumerate(views):
+                (x, y), = project(view, xyz[gaussian : gaussian + 1])
+                point = (x, y) if expected == "centre" else (math.floor(x) + 0.5, math.floor(y) + 0.5)
+                f = np.concatenate([np.eye(4)[index], np.asarray(point) / 10])
+                features.append(f / np.linalg.norm(f))
+            mean = np.mean(features, axis=0)
+            np.testing.assert_allclose(gsff_map.descriptors[row], mean / np.linalg.norm(mean), atol=1e-5)
+
+
 def test_projection_average_score_is_the_view_count():
     views = [look_view(f"v{i}", [0.3 * i, 0, 0]) for i in range(4)]
     # Centres along a line in front of cameras that step right: each is seen by a different number of views.

@@ -25,9 +25,9 @@ def register(subparsers) -> None:
     parser.add_argument("--anchors", type=int, help="sampling anchors (plug 16384, split 32768)")
     parser.add_argument("--k", type=int, help="Gaussians per anchor group (32)")
     parser.add_argument("--seed", type=int, help="seed of the anchor draw (0)")
-    parser.add_argument("--sample-at", choices=["centre", "argmax"],
-                        help="where each view's feature is sampled: the projected Gaussian centre or the paper's "
-                             "argmax pixel")
+    parser.add_argument("--sample-at", choices=["auto", "centre", "argmax"],
+                        help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
+                             "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
     parser.set_defaults(func=run)
 
