@@ -22,7 +22,7 @@ import torch
 
 from . import logger
 from .devices import resolve_device
-from .errors import GSFFError, MapFormatError
+from .errors import GSFFError, InvalidConfigError, MapFormatError
 from .features import get_extractor
 from .gsff_map import GSFFMap
 from .matching import many_to_one_count, match_descriptors
@@ -60,6 +60,19 @@ class LocalizerConfig:
     refine_radius: int = 2
     refine_min_score: float = 0.75
     refine_max_error: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name, low in (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise InvalidConfigError(f"{name} = {value!r} must be an integer >= {low}")
+        if self.max_trials < self.min_trials:
+            raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
+        for name in ("ransac_max_error", "refine_max_error"):
+            if not getattr(self, name) > 0:
+                raise InvalidConfigError(f"{name} = {getattr(self, name)!r} must be > 0 pixels")
+        if not 0 < self.confidence < 1:
+            raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
 
     @staticmethod
     def preset(name: str, **overrides) -> LocalizerConfig:

@@ -179,3 +179,16 @@ def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
     (tmp_path / "queries.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
     with pytest.raises(MapFormatError, match="no points"):
         localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", device="cpu")
+
+
+@pytest.mark.parametrize("setting", [
+    {"refine_radius": 0}, {"refine_iterations": -1}, {"num_keypoints": 0}, {"min_trials": 10, "max_trials": 5},
+    {"refine_max_error": 0.0}, {"ransac_max_error": -1.0}, {"confidence": 1.0}, {"refine_iterations": 1.5},
+])
+def test_settings_out_of_range_are_clear_errors(setting):
+    from gsff_plugin.errors import InvalidConfigError
+
+    name = next(iter(setting))
+    with pytest.raises(InvalidConfigError, match=name):
+        LocalizerConfig(**setting)
+    assert LocalizerConfig.preset("sparse").refine_iterations == 0
