@@ -72,10 +72,12 @@ def refine_correspondences(
     if map_descriptors.shape != (len(xyz), dim):
         raise ValueError(f"map descriptors of shape {tuple(map_descriptors.shape)} for {len(xyz)} points of {dim}-D")
     pixels, in_front = project_points(xyz, camera, cam_from_world)
-    corner = np.floor(pixels).astype(np.int64)  # the pixel whose area holds the projection
+    # The pixel whose area holds the projection; far-off or non-finite projections (points near the camera
+    # plane) are clipped outside the image first, so that no cast overflows.
+    finite = np.isfinite(pixels).all(axis=1)[:, None]
+    corner = np.floor(np.where(finite, np.clip(pixels, -1, max(width, height) + 1), -1)).astype(np.int64)
     inside = np.nonzero(
-        np.isfinite(pixels).all(axis=1)
-        & (corner[:, 0] >= radius) & (corner[:, 0] < width - radius)
+        (corner[:, 0] >= radius) & (corner[:, 0] < width - radius)
         & (corner[:, 1] >= radius) & (corner[:, 1] < height - radius)
     )[0]
     point_ids, corner = in_front[inside], corner[inside]

@@ -58,17 +58,20 @@ def test_points_are_found_at_their_peaks_to_a_tenth_of_a_pixel():
     assert (refined.scores > 0.9).all()
 
 
+@pytest.mark.filterwarnings("error")
 def test_weak_cut_off_and_outside_points_are_dropped():
     peaks = np.array([[20.5, 20.5], [40.5, 24.5], [10.5, 10.5]])
     dense = peaked_dense(peaks, dim=6)
     # Point 0 projects 1 px off its peak (kept); point 1 projects 4 px off (its maximum is cut off by a
     # radius-2 window: dropped); point 2 projects at its peak but its descriptor scores at most 0.5
-    # (dropped by min_score 0.75); point 3 projects outside the image; point 4 is behind the camera.
+    # (dropped by min_score 0.75); point 3 projects outside the image; point 4 is behind the camera; point 5
+    # projects 10^301 px away, beyond any integer (dropped, without an overflow warning).
     projected = np.array([[21.5, 20.5], [44.5, 24.5], [10.5, 10.5], [70.0, 10.0], [30.0, 30.0]])
     depth = np.array([3.0, 3.0, 3.0, 3.0, -3.0])
     xyz = np.column_stack([(projected - [WIDTH / 2, HEIGHT / 2]) / FOCAL * depth[:, None], depth])
-    descriptors = torch.zeros(5, 6)
-    descriptors[0, 0] = descriptors[1, 1] = descriptors[3, 0] = descriptors[4, 0] = 1.0
+    xyz = np.concatenate([xyz, [[1e300, 0.5, 1.0]]])
+    descriptors = torch.zeros(6, 6)
+    descriptors[0, 0] = descriptors[1, 1] = descriptors[3, 0] = descriptors[4, 0] = descriptors[5, 0] = 1.0
     descriptors[2, 2] = descriptors[2, 4] = 2**-0.5  # half on channel 2, half on an empty channel
     refined = refine_correspondences(dense, xyz, descriptors, camera(), np.eye(4), radius=2, min_score=0.75)
     assert refined.map_idx.tolist() == [0]
