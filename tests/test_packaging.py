@@ -55,3 +55,14 @@ def test_cli_version_and_help():
     help_text = subprocess.run([sys.executable, "-m", "gsff_plugin", "--help"], capture_output=True, text=True,
                                check=True).stdout
     assert "usage: gsff" in help_text
+
+
+def test_ci_runs_the_readme_set_up_and_test_commands_verbatim():
+    """The README's two set-up commands (the lines after its "# 1." and "# 2." comments) are command lines of
+    .ci/run, in that order: CI installs and tests exactly as a new user does."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8").splitlines()
+    commands = [readme[index + 1] for index, line in enumerate(readme) if line.startswith(("# 1. ", "# 2. "))]
+    assert len(commands) == 2 and "pip install" in commands[0] and "pytest" in commands[1]
+    ci_lines = [line for line in (ROOT / ".ci" / "run").read_text(encoding="utf-8").splitlines()
+                if line and not line.startswith("#")]
+    assert [line for line in ci_lines if line in commands] == commands
