@@ -48,7 +48,7 @@ from gsff_plugin.adapters.real_scenes import (
     prepare_snowmiku_colmap,
     read_scene,
 )
-from gsff_plugin.eval.metrics import compute_errors, summarize
+from gsff_plugin.eval.metrics import PoseErrors, Threshold, compute_errors, recall, summarize
 
 from gsff_plugin import logger
 from gsff_plugin.baselines import SfMConfig, build_baseline, build_sfm_map
@@ -69,6 +69,7 @@ LABELS = {
     "sfm": "SfM map (HLoc-style)",
 }
 RECALLS = ("1cm1deg", "5cm5deg", "25cm2deg")
+FIVE_CM_FIVE_DEG = Threshold(0.05, 5.0)
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "gsff-accuracy"
 
 
@@ -210,12 +211,12 @@ class SharedDetections:
     def __enter__(self) -> SharedDetections:
         original = self.extractor.detect
 
-        def detect(image, num_keypoints=2048):
+        def detect(image, num_keypoints=2048, with_dense=False):
             digest = hashlib.sha1(image.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
-            key = (digest, tuple(image.shape), int(num_keypoints))
+            key = (digest, tuple(image.shape), int(num_keypoints), bool(with_dense))
             if key not in self.cache:
                 start = time.perf_counter()
-                self.cache[key] = original(image, num_keypoints=num_keypoints)
+                self.cache[key] = original(image, num_keypoints=num_keypoints, with_dense=with_dense)
                 self.seconds[key] = time.perf_counter() - start
             self.last_key = key
             return self.cache[key]
@@ -288,12 +289,16 @@ def query_kinds(scene: SceneFiles) -> dict[str, str]:
     return json.loads(info.read_text(encoding="utf-8"))["queries"] if info.is_file() else {}
 
 
-def recall_by_kind(errors, kinds: dict[str, str]) -> dict[str, float]:
-    """Share of each kind's queries within 5 cm / 5 deg (strict, as ``eval.metrics.recall``; a failure is not)."""
-    within = {name: bool(t < 0.05 and r < 5.0) for name, t, r in zip(errors.names, errors.t_err, errors.r_err,
-                                                                       strict=True)}
-    return {kind: float(np.mean([within[n] for n, k in kinds.items() if k == kind]))
-            for kind in sorted(set(kinds.values()))}
+def recall_by_kind(errors: PoseErrors, kinds: dict[str, str]) -> dict[str, float]:
+    """``eval.metrics.recall`` at 5cm/5deg of each kind's queries."""
+    by_kind = {}
+    for kind in sorted(set(kinds.values())):
+        mask = np.array([kinds.get(name) == kind for name in errors.names])
+        subset = dataclasses.replace(errors, names=[n for n, m in zip(errors.names, mask, strict=True) if m],
+                                     t_err=errors.t_err[mask], r_err=errors.r_err[mask],
+                                     localized=errors.localized[mask])
+        by_kind[kind] = recall(subset, [FIVE_CM_FIVE_DEG])[FIVE_CM_FIVE_DEG.key]
+    return by_kind
 
 
 HEADER = ("| method | median cm / deg | 1cm/1deg | 5cm/5deg | 25cm/2deg | points | MB | mapping s | ms/query "

@@ -154,7 +154,8 @@ def localize_image(
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
 
     start = time.perf_counter()
-    keypoints = extractor.detect(image.to(device), num_keypoints=config.num_keypoints)
+    keypoints = extractor.detect(image.to(device), num_keypoints=config.num_keypoints,
+                                 with_dense=config.refine_iterations > 0)
     extract_ms = 1e3 * (time.perf_counter() - start)
 
     start = time.perf_counter()
@@ -176,8 +177,8 @@ def localize_image(
     points3d = gsff_map.xyz[matches.map_idx.cpu().numpy()]
     estimate = estimate_pose(
         points2d, points3d, camera,
-        max_error=config.ransac_max_error * max(camera.width, camera.height) / REFERENCE_EDGE,
-        min_trials=config.min_trials, max_trials=config.max_trials, confidence=config.confidence, seed=config.seed,
+        max_error=_at_working_size(config.ransac_max_error, camera), min_trials=config.min_trials,
+        max_trials=config.max_trials, confidence=config.confidence, seed=config.seed,
     )
     result.pnp_ms = 1e3 * (time.perf_counter() - start)
     if estimate is None:
@@ -191,6 +192,11 @@ def localize_image(
         _refine(result, gsff_map, keypoints.dense, map_descriptors.descriptors, camera, config)
         result.refine_ms = 1e3 * (time.perf_counter() - start)
     return result
+
+
+def _at_working_size(pixels_at_reference: float, camera) -> float:
+    """A pixel threshold given at a ``REFERENCE_EDGE`` longest edge, at ``camera``'s (working) size."""
+    return pixels_at_reference * max(camera.width, camera.height) / REFERENCE_EDGE
 
 
 def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, map_descriptors: torch.Tensor,
@@ -208,7 +214,7 @@ def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, 
             return
         estimate = estimate_pose(
             refined.points2d, gsff_map.xyz[refined.map_idx], camera,
-            max_error=config.refine_max_error * max(camera.width, camera.height) / REFERENCE_EDGE,
+            max_error=_at_working_size(config.refine_max_error, camera),
             min_trials=REFINE_MIN_TRIALS, max_trials=config.max_trials, confidence=config.confidence,
             seed=config.seed,
         )

@@ -106,6 +106,27 @@ def test_describe_at_detected_points_reproduces_detect(name):
 
 
 @needs_snowmiku
+def test_dense_map_holds_the_descriptor_of_every_pixel_centre():
+    """``detect(with_dense=True)``: DISK's dense[y, x] is describe() at (x + 0.5, y + 0.5) and the keypoints'
+    descriptors are read from it; without the flag, and for ALIKED (no dense map), ``dense`` is None."""
+    extractor = get_extractor("disk")
+    assert extractor.has_dense_descriptors
+    image = load_image(PAIR[0])
+    keypoints = extractor.detect(image, num_keypoints=256, with_dense=True)
+    assert keypoints.dense.shape == (SIZE[1], SIZE[0], extractor.dim) and keypoints.dense.is_contiguous()
+    rng = np.random.default_rng(1)
+    pixels = torch.from_numpy(rng.integers(0, [SIZE[0], SIZE[1]], size=(40, 2)))
+    described = extractor.describe(image, pixels.float() + 0.5)
+    torch.testing.assert_close(keypoints.dense[pixels[:, 1], pixels[:, 0]], described, atol=1e-5, rtol=0)
+    columns, rows = (keypoints.points - 0.5).long().T
+    torch.testing.assert_close(keypoints.dense[rows, columns], keypoints.descriptors, atol=1e-5, rtol=0)
+    assert extractor.detect(image, num_keypoints=256).dense is None
+    aliked = get_extractor("aliked-t16")
+    assert not aliked.has_dense_descriptors
+    assert aliked.detect(image, num_keypoints=64, with_dense=True).dense is None
+
+
+@needs_snowmiku
 def test_disk_describe_interpolates_between_pixel_centres():
     """Halfway between two pixel centres DISK's descriptor is the normalised mean of the two centres' ones."""
     extractor = get_extractor("disk")

@@ -101,7 +101,8 @@ def test_dense_refinement_brings_a_perturbed_pose_back(scene, geometric_map):
                           extractor=DEFAULT_EXTRACTOR, max_size=geometric_map.max_size)
         descriptors = own_map.descriptors_on("cpu").descriptors
         view, image = scene.train_views[index], scene.train_images[index]
-        keypoints = extractor.detect(image)
+        assert extractor.detect(image).dense is None
+        keypoints = extractor.detect(image, with_dense=True)
         assert keypoints.dense.shape == (view.height, view.width, extractor.dim)
         perturbed = view.cam_from_world.copy()
         perturbed[:3, :3] = rotation_about([1, 2, 3], 0.04) @ perturbed[:3, :3]

@@ -28,7 +28,8 @@ class Keypoints:
     ``points (M, 2)`` float32 COLMAP pixel coordinates (x, y); ``descriptors (M, D)`` float32 L2-normalised;
     ``scores (M,)`` float32 detector scores (larger is better; the scale depends on the network).
     ``dense (H, W, D)`` float32 L2-normalised, channels last: the descriptor at every pixel centre of the
-    image, from extractors whose network makes one (DISK; None otherwise); the localizer's refinement uses it.
+    image, when ``detect`` was asked for it and the network makes one (DISK; None otherwise); the localizer's
+    refinement uses it.
     """
 
     points: torch.Tensor
@@ -44,7 +45,7 @@ class Extractor(ABC):
     """A local-feature network wrapped for the map builder (``describe``) and the localizer (``detect``).
 
     Subclasses set ``name`` (the registry name) and ``dim`` (descriptor length) and implement the two methods;
-    ``has_dense_descriptors`` says whether ``detect`` fills ``Keypoints.dense``.
+    ``has_dense_descriptors`` says whether ``detect(..., with_dense=True)`` fills ``Keypoints.dense``.
     """
 
     name: str
@@ -62,8 +63,9 @@ class Extractor(ABC):
         """
 
     @abstractmethod
-    def detect(self, image: torch.Tensor, num_keypoints: int = 2048) -> Keypoints:
-        """At most ``num_keypoints`` keypoints with descriptors, the strongest after the network's NMS."""
+    def detect(self, image: torch.Tensor, num_keypoints: int = 2048, with_dense: bool = False) -> Keypoints:
+        """At most ``num_keypoints`` keypoints with descriptors, the strongest after the network's NMS; with
+        ``with_dense`` also the dense descriptor map, where the network makes one (``has_dense_descriptors``)."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r})"

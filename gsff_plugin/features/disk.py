@@ -56,7 +56,7 @@ class DiskExtractor(Extractor):
             sampled = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=False)
             return F.normalize(sampled[0, :, 0].T, dim=1).float()
 
-    def detect(self, image: torch.Tensor, num_keypoints: int = 2048) -> Keypoints:
+    def detect(self, image: torch.Tensor, num_keypoints: int = 2048, with_dense: bool = False) -> Keypoints:
         from kornia.feature.disk.detector import heatmap_to_keypoints
 
         batch = self._batch(image)
@@ -67,5 +67,6 @@ class DiskExtractor(Extractor):
                 heatmap, n=count, window_size=NMS_WINDOW, score_threshold=DETECTION_THRESHOLD
             )[0]
             features = keypoints.merge_with_descriptors(descriptors[0])
-            dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous()
+            # Channels last costs about 150 ms at 640x480 on 2 cores: only when asked for.
+            dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous() if with_dense else None
         return sort_by_score(features.keypoints + 0.5, features.descriptors, features.detection_scores, dense)
