@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from .aggregation import WeightSets
 from .errors import InputFileError
 from .progress import progress
-from .views import View
+from .views import View, project_to_view
 
 DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
@@ -39,15 +39,6 @@ def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:
     row_max.scatter_reduce_(0, rows, weights, reduce="amax")
     exp = torch.exp(weights - row_max[rows])
     return exp / torch.zeros_like(row_max).index_add_(0, rows, exp)[rows]
-
-
-def projected_centres(means: torch.Tensor, view: View) -> torch.Tensor:
-    """(P, 2) float32 COLMAP pixel coordinates of world points ``means (P, 3)`` in ``view`` (its pinhole K)."""
-    cam_from_world = torch.as_tensor(view.cam_from_world, dtype=torch.float64, device=means.device)
-    K = torch.as_tensor(view.K, dtype=torch.float64, device=means.device)
-    in_camera = means.double() @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-    pixels = in_camera @ K.T
-    return (pixels[:, :2] / pixels[:, 2:].clamp(min=1e-12)).float()
 
 
 def register_descriptors(
@@ -91,7 +82,7 @@ def register_descriptors(
                 "at the working resolution of the map; load it resized to the view's width and height"
             )
         if sample_at == "centre":
-            points = projected_centres(means[rows[entries]].to(device), view)
+            points = project_to_view(means[rows[entries]].to(device), view)[0].float()
         else:
             pixels = weight_sets.pixels[entries].long()
             points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5

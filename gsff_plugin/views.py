@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,18 @@ class View:
         """(3,) camera centre in world coordinates."""
         rotation, translation = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
         return -rotation.T @ translation
+
+
+def project_to_view(points: torch.Tensor, view: View) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points ``points (N, 3)`` through ``view``'s pose and pinhole K: COLMAP pixel coordinates ``(N, 2)``
+    and camera-frame depths ``(N,)``, float64 on the points' device. Points at depth <= 0 are divided by 1
+    instead (their pixels mean nothing: filter them by depth)."""
+    K = torch.as_tensor(np.asarray(view.K), dtype=torch.float64, device=points.device)
+    pose = torch.as_tensor(np.asarray(view.cam_from_world), dtype=torch.float64, device=points.device)
+    in_camera = points.double() @ pose[:3, :3].T + pose[:3, 3]
+    depth = in_camera[:, 2]
+    pixels = (in_camera @ K.T)[:, :2] / torch.where(depth > 0, depth, 1.0)[:, None]
+    return pixels, depth
 
 
 def working_size(width: int, height: int, max_size: int) -> tuple[int, int]:

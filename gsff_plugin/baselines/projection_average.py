@@ -15,7 +15,6 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 from .. import logger
@@ -26,18 +25,14 @@ from ..gaussians import Gaussians
 from ..raster import ViewHits
 from ..raster.projection import NEAR_PLANE
 from ..sampling import Selection, sample_salient
-from ..views import View
+from ..views import View, project_to_view
 
 
 def projection_hits(means: torch.Tensor, view: View) -> ViewHits:
     """The centres ``means (N,3)`` that ``view`` sees (in front of the near plane, inside the image), with
     weight 1 and the flat index ``y * width + x`` of the pixel they project into (COLMAP convention)."""
-    K = torch.as_tensor(np.asarray(view.K), dtype=torch.float64, device=means.device)
-    pose = torch.as_tensor(np.asarray(view.cam_from_world), dtype=torch.float64, device=means.device)
-    camera = means.double() @ pose[:3, :3].T + pose[:3, 3]
-    depth = camera[:, 2]
+    pixels, depth = project_to_view(means, view)
     in_front = depth > NEAR_PLANE
-    pixels = (camera @ K.T)[:, :2] / torch.where(in_front, depth, 1.0)[:, None]
     x, y = torch.floor(pixels[:, 0]), torch.floor(pixels[:, 1])
     seen = in_front & (x >= 0) & (x < view.width) & (y >= 0) & (y < view.height)
     ids = seen.nonzero().squeeze(1)
