@@ -1,6 +1,6 @@
 """Test session set-up and the expensive fixtures shared by several test modules.
 
-Importing the package first sets its OpenMP wait policy before torch loads. The tiny synthetic scene and the
+Importing the package first sets its OpenMP wait policy before torch loads. The demo's synthetic scene and the
 demo run (scene -> SplitGS-Loc map -> localized queries) are made once per session.
 """
 

@@ -1,7 +1,6 @@
 """Real-image scenes: Inria cameras.json poses, cameras.bin, hold-out, the prepared folders (lund_door,
 snowmiku_colmap), and points triangulated on distorted snowmiku photos against the original SfM points."""
 
-
 import numpy as np
 import pytest
 import torch

@@ -17,7 +17,8 @@ def register(subparsers) -> None:
         "--preset",
         default="tiny",
         choices=["tiny", "demo", "indoor", "outdoor"],
-        help="tiny: small room for tests; indoor: 7Scenes-like room; outdoor: Cambridge-like facade (default tiny)",
+        help="tiny: small room for tests; demo: that room at 640x480 (gsff demo); indoor: 7Scenes-like room; "
+             "outdoor: Cambridge-like facade (default tiny)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default 0)")
     parser.add_argument("--num-train", type=int, help="training views (default: the preset's)")
