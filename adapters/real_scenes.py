@@ -281,8 +281,8 @@ def prepare_snowmiku(
     ``map_every``: only every ``map_every``-th training photo (sorted) goes into the model (lighter maps)."""
     import tempfile
 
-    from gsff_plugin.baselines.sfm_map import build_sfm_map
     from gsff_plugin.features import get_extractor
+    from gsff_plugin.pipelines.sfm_map import build_sfm_map
 
     from .colmap import load_views
     from .images import load_image

@@ -51,14 +51,15 @@ from gsff_plugin.adapters.real_scenes import (
 from gsff_plugin.eval.metrics import PoseErrors, Threshold, compute_errors, recall, summarize
 
 from gsff_plugin import logger
-from gsff_plugin.baselines import SfMConfig, build_baseline, build_sfm_map
 from gsff_plugin.baselines.nn_upsampling import select_nn_upsampled
 from gsff_plugin.baselines.projection_average import select_projection_average
-from gsff_plugin.build import build_map
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features import get_extractor
 from gsff_plugin.gsff_map import GSFFMap
-from gsff_plugin.localize import LocalizerConfig, localize_image
+from gsff_plugin.pipelines.baselines import build_baseline
+from gsff_plugin.pipelines.build import build_map
+from gsff_plugin.pipelines.localize import LocalizerConfig, localize_image
+from gsff_plugin.pipelines.sfm_map import SfMConfig, build_sfm_map
 
 ROWS = ("split", "plug", "proj-avg", "nn-upsampling", "sfm")
 LABELS = {

@@ -186,16 +186,16 @@ def scene_gaussians(gaussians: str | Path | Mapping[str, str | Path], scene: str
 
 def run_build(colmap_dir, images_dir, gaussians_path, out_dir, method="split", device="auto", overwrite=False,
               **config_overrides):
-    """``gsff_plugin.build.build_map`` (imported on use): builds and writes the map, returns the GSFFMap."""
-    from gsff_plugin.build import build_map
+    """``gsff_plugin.pipelines.build.build_map`` (imported on use): builds and writes the map, returns the GSFFMap."""
+    from gsff_plugin.pipelines.build import build_map
 
     return build_map(colmap_dir, images_dir, gaussians_path, out_dir, method=method, device=device,
                      overwrite=overwrite, **config_overrides)
 
 
 def run_localize(map_dir, queries_path, images_dir, out_results_path, config=None, device="auto"):
-    """``gsff_plugin.localize.localize`` (imported on use): writes hloc results, returns LocalizationResults."""
-    from gsff_plugin.localize import localize
+    """``pipelines.localize.localize`` (imported on use): writes hloc results, returns LocalizationResults."""
+    from gsff_plugin.pipelines.localize import localize
 
     return localize(map_dir, queries_path, images_dir, out_results_path, config=config, device=device)
 

@@ -14,7 +14,7 @@ import gsff_plugin  # noqa: F401  (sets OMP_WAIT_POLICY=PASSIVE unless the envir
 @pytest.fixture(scope="session")
 def demo_scene():
     """The rendered scene of ``gsff demo`` (preset ``demo``, seed 0); read-only: tests must not modify it."""
-    from gsff_plugin.demo import DEMO_PRESET
+    from gsff_plugin.pipelines.demo import DEMO_PRESET
     from gsff_plugin.synthetic import make_scene
 
     return make_scene(DEMO_PRESET, seed=0)
@@ -23,7 +23,7 @@ def demo_scene():
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory, demo_scene):
     """``gsff demo`` as the README runs it: ``(out_dir, summary)`` with out_dir/scene, out_dir/map, results."""
-    from gsff_plugin.demo import run_demo
+    from gsff_plugin.pipelines.demo import run_demo
 
     out_dir = tmp_path_factory.mktemp("demo")
     summary = run_demo(out_dir, seed=0, device="cpu", scene=demo_scene)

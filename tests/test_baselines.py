@@ -8,9 +8,14 @@ import pytest
 import torch
 from shared_data import REAL as DATA
 
-from gsff_plugin.baselines import map_from_selection, nn_upsample, projection_hits, select_projection_average
+from gsff_plugin.baselines import nn_upsample, projection_hits, select_projection_average
 from gsff_plugin.baselines.nn_upsampling import neighbour_indices, select_nn_upsampled
-from gsff_plugin.baselines.sfm_map import (
+from gsff_plugin.baselines.triangulation import Tracks, triangulate_known_poses
+from gsff_plugin.config import BuildConfig
+from gsff_plugin.features import Keypoints
+from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.pipelines.build import map_from_selection
+from gsff_plugin.pipelines.sfm_map import (
     SfMConfig,
     build_sfm_map,
     fundamental_matrix,
@@ -18,10 +23,6 @@ from gsff_plugin.baselines.sfm_map import (
     sampson_distances,
     track_descriptors,
 )
-from gsff_plugin.baselines.triangulation import Tracks, triangulate_known_poses
-from gsff_plugin.config import BuildConfig
-from gsff_plugin.features import Keypoints
-from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.views import View
 
 LUND = DATA / "lund_door"

@@ -99,7 +99,7 @@ def test_descriptor_files_agree_and_build_record_is_complete(demo_run):
 def test_gaussians_in_another_frame_stop_the_build_with_a_clear_error(demo_run, tmp_path):
     from gsff_plugin.adapters import load_gaussians, write_ply
 
-    from gsff_plugin.build import build_map
+    from gsff_plugin.pipelines.build import build_map
 
     scene = demo_run[0] / "scene"
     gaussians = load_gaussians(scene / "gaussians.ply")
@@ -112,7 +112,7 @@ def test_gaussians_in_another_frame_stop_the_build_with_a_clear_error(demo_run, 
 
 @pytest.mark.parametrize("damage", ["missing", "unreadable"])
 def test_bad_training_image_fails_before_any_work(demo_run, tmp_path, monkeypatch, damage):
-    import gsff_plugin.build as build
+    import gsff_plugin.pipelines.build as build
 
     scene = demo_run[0] / "scene"
     images = tmp_path / "images"
@@ -133,7 +133,7 @@ def test_bad_training_image_fails_before_any_work(demo_run, tmp_path, monkeypatc
 
 
 def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, tmp_path, monkeypatch):
-    import gsff_plugin.build as build
+    import gsff_plugin.pipelines.build as build
 
     scene = demo_run[0] / "scene"
 

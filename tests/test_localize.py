@@ -20,7 +20,14 @@ from gsff_plugin.eval.metrics import compute_errors
 from gsff_plugin.errors import MapFormatError
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap, Observations
-from gsff_plugin.localize import LocalizationResult, LocalizerConfig, _refine, localize, localize_image, stats_paths
+from gsff_plugin.pipelines.localize import (
+    LocalizationResult,
+    LocalizerConfig,
+    _refine,
+    localize,
+    localize_image,
+    stats_paths,
+)
 
 
 @pytest.fixture(scope="module")

@@ -134,8 +134,8 @@ def test_points_triangulated_on_distorted_photos_match_the_original_sfm_points(t
     distortion barely moves them: its coefficient is checked against cameras.bin above)."""
     from gsff_plugin.adapters import load_image
 
-    from gsff_plugin.baselines.sfm_map import SfMConfig, build_sfm_map
     from gsff_plugin.features import get_extractor
+    from gsff_plugin.pipelines.sfm_map import SfMConfig, build_sfm_map
 
     poses = poses_from_inria_cameras(SNOWMIKU / "cameras.json")
     names = sorted(poses)[::16]  # 6 photos around the plush: wide baselines

@@ -33,7 +33,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..build import build_map
+    from ..pipelines.build import build_map
 
     build_map(
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,

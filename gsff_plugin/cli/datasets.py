@@ -67,7 +67,7 @@ def register(subparsers) -> None:
 
 
 def _localizer(args):
-    from ..localize import LocalizerConfig
+    from ..pipelines.localize import LocalizerConfig
 
     return LocalizerConfig.preset(args.localizer)
 

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..demo import run_demo
+    from ..pipelines.demo import run_demo
 
     summary = run_demo(args.out, preset=args.preset, seed=args.seed, method=args.method, device=args.device,
                        overwrite=args.overwrite)

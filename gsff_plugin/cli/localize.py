@@ -28,7 +28,7 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..localize import LocalizerConfig, localize
+    from ..pipelines.localize import LocalizerConfig, localize
 
     config = LocalizerConfig.preset(
         args.preset, num_keypoints=args.num_keypoints, match_threshold=args.match_threshold, mutual=args.mutual,

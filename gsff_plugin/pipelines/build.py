@@ -16,15 +16,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import __version__, logger
-from .config import BuildConfig
-from .devices import resolve_device
-from .errors import InputFileError, OutputExistsError
-from .features import Extractor, get_extractor
-from .gsff_map import GSFFMap, Observations
-from .registration import LoadImageFn, register_descriptors
-from .sampling import Selection, select_map_gaussians
-from .views import View
+from .. import __version__, logger
+from ..config import BuildConfig
+from ..devices import resolve_device
+from ..errors import InputFileError, OutputExistsError
+from ..features import Extractor, get_extractor
+from ..gsff_map import GSFFMap, Observations
+from ..registration import LoadImageFn, register_descriptors
+from ..sampling import Selection, select_map_gaussians
+from ..views import View
 
 
 def map_from_selection(
@@ -91,8 +91,8 @@ def build_map(
     Every input is checked before any heavy work: the images must exist and be readable, the output folder
     must not exist (unless ``overwrite``), the Gaussians must be valid and in the COLMAP frame.
     """
-    from .adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
-    from .adapters.map_io import write_map
+    from ..adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
+    from ..adapters.map_io import write_map
 
     start = time.perf_counter()
     config = config or BuildConfig.preset(method, **{k: v for k, v in config_overrides.items() if v is not None})

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..baselines.triangulation import Tracks, triangulate_known_poses
 from ..errors import InvalidConfigError
 from ..features import Extractor, Keypoints
 from ..gsff_map import GSFFMap, Observations
 from ..matching import match_descriptors
 from ..progress import progress
 from ..views import View
-from .triangulation import Tracks, triangulate_known_poses
 
 
 @dataclass(frozen=True)

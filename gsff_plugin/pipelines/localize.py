@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import logger
-from .devices import resolve_device
-from .errors import GSFFError, InvalidConfigError, MapFormatError
-from .features import get_extractor
-from .gsff_map import GSFFMap
-from .matching import many_to_one_count, match_descriptors
-from .progress import progress
-from .views import working_size
+from .. import logger
+from ..devices import resolve_device
+from ..errors import GSFFError, InvalidConfigError, MapFormatError
+from ..features import get_extractor
+from ..gsff_map import GSFFMap
+from ..matching import many_to_one_count, match_descriptors
+from ..progress import progress
+from ..views import working_size
 
 REFERENCE_EDGE = 640
 """Longest image edge (px) at which ``ransac_max_error`` is given; it is scaled with the working resolution."""
@@ -147,7 +147,7 @@ def localize_image(
     the map's extractor; each keypoint is matched to its nearest map descriptor by cosine; the pose comes from
     pycolmap's RANSAC + refinement with COLMAP-convention points.
     """
-    from .adapters.pose import estimate_pose
+    from ..adapters.pose import estimate_pose
 
     config = config or LocalizerConfig()
     extractor = get_extractor(gsff_map.extractor, device)
@@ -202,8 +202,8 @@ def _at_working_size(pixels_at_reference: float, camera) -> float:
 def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, map_descriptors: torch.Tensor,
             camera, config: LocalizerConfig) -> None:
     """Rounds of dense refinement of ``result``'s pose, in place; a round that fails keeps the pose before it."""
-    from .adapters.pose import estimate_pose
-    from .refinement import refine_correspondences
+    from ..adapters.pose import estimate_pose
+    from ..refinement import refine_correspondences
 
     for _ in range(config.refine_iterations):
         refined = refine_correspondences(
@@ -235,9 +235,9 @@ def localize(
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results."""
-    from .adapters.atomic import atomic_write_text
-    from .adapters.hloc_io import read_query_list, write_results
-    from .adapters.images import read_image
+    from ..adapters.atomic import atomic_write_text
+    from ..adapters.hloc_io import read_query_list, write_results
+    from ..adapters.images import read_image
 
     config = config or LocalizerConfig()
     device = resolve_device(device)

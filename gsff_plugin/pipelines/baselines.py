@@ -12,7 +12,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from .. import logger
-from ..build import map_from_selection
 from ..config import BuildConfig
 from ..devices import resolve_device
 from ..features import get_extractor
@@ -20,6 +19,7 @@ from ..gaussians import Gaussians
 from ..gsff_map import GSFFMap
 from ..sampling import Selection
 from ..views import View
+from .build import map_from_selection
 
 Selector = Callable[[Gaussians, Sequence[View], BuildConfig], Selection]
 """(Gaussians on the build device, training views, config) -> the selected map Gaussians with weight sets."""
