@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from gsff_plugin.adapters.triangulation import Tracks, triangulate_known_poses
 from shared_data import REAL as DATA
 
 from gsff_plugin.baselines import nn_upsample, projection_hits, select_projection_average
 from gsff_plugin.baselines.nn_upsampling import neighbour_indices, select_nn_upsampled
-from gsff_plugin.baselines.triangulation import Tracks, triangulate_known_poses
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features import Keypoints
 from gsff_plugin.gaussians import Gaussians

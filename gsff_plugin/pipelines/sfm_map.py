@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from .. import logger
-from ..baselines.triangulation import Tracks, triangulate_known_poses
+from ..adapters.triangulation import Tracks, triangulate_known_poses
 from ..errors import InvalidConfigError
 from ..features import Extractor, Keypoints
 from ..gsff_map import GSFFMap, Observations

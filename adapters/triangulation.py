@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..views import View
+from gsff_plugin.views import View
 
 
 @dataclass(frozen=True)
