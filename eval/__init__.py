@@ -5,6 +5,7 @@
 - ``metrics``: per-query errors (``compute_errors``), medians and recall (``summarize``), scene averages.
 - ``report``: JSON, per-query CSV and markdown tables in the paper's format.
 - ``plots``: trajectory from above coloured by error, cumulative error curves (PNG).
-- ``cambridge``, ``sevenscenes`` (with ``pipeline_common``): the paper's two benchmarks end to end, like hloc's
-  ``pipelines/Cambridge`` and ``pipelines/7Scenes`` (``gsff cambridge``, ``gsff 7scenes``).
+
+The paper's two benchmarks end to end are pipelines: ``gsff_plugin.pipelines.cambridge`` and
+``gsff_plugin.pipelines.sevenscenes``.
 """

@@ -1,4 +1,4 @@
-"""``gsff cambridge`` and ``gsff 7scenes``: the paper's benchmarks end to end (``gsff_plugin.eval.cambridge`` /
+"""``gsff cambridge`` and ``gsff 7scenes``: the paper's benchmarks end to end (``gsff_plugin.pipelines.cambridge`` /
 ``sevenscenes``): prepare the COLMAP model and query list per scene, build the map, localize, print the table."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def _override(text: str) -> tuple[str, object]:
-    from ..eval.pipeline_common import parse_override
+    from ..pipelines.datasets import parse_override
 
     try:
         return parse_override(text)
@@ -73,7 +73,7 @@ def _localizer(args):
 
 
 def run_cambridge(args) -> int:
-    from ..eval import cambridge
+    from ..pipelines.cambridge import pipeline as cambridge
 
     cambridge.run(args.dataset, args.gaussians, args.outputs, scenes=args.scenes, gt_dir=args.gt_dir,
                   gt_source=args.gt_source, method=args.method, device=args.device, overwrite=args.overwrite,
@@ -82,7 +82,7 @@ def run_cambridge(args) -> int:
 
 
 def run_sevenscenes(args) -> int:
-    from ..eval import sevenscenes
+    from ..pipelines.sevenscenes import pipeline as sevenscenes
 
     sevenscenes.run(args.dataset, args.pgt, args.gaussians, args.outputs, scenes=args.scenes,
                     train_poses=args.train_poses, train_model=args.train_model, train_stride=args.train_stride,

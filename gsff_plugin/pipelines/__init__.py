@@ -5,4 +5,6 @@
 - ``demo``: the built-in synthetic demo (``gsff demo``).
 - ``baselines``, ``sfm_map``: the baselines' map building (Gaussian selectors of ``gsff_plugin.baselines``; the
   classic SfM map).
+- ``cambridge/pipeline.py``, ``sevenscenes/pipeline.py`` (sharing ``datasets``): the paper's two benchmarks end
+  to end, like hloc's ``pipelines/Cambridge`` and ``pipelines/7Scenes`` (``gsff cambridge``, ``gsff 7scenes``).
 """

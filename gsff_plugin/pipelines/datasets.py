@@ -24,12 +24,11 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 
 from gsff_plugin import logger
+from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
-
-from . import metrics, report
+from gsff_plugin.eval import metrics, report
 
 MODEL_DIR = "model_train"
 QUERY_LIST = "query_list_with_intrinsics.txt"

@@ -21,13 +21,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-from gsff_plugin.adapters.hloc_io import write_query_list
-
 from gsff_plugin import logger
+from gsff_plugin.adapters.hloc_io import write_query_list
 from gsff_plugin.errors import InputFileError, NameMismatchError
+from gsff_plugin.eval import readers
 
-from . import readers
-from .pipeline_common import (
+from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
@@ -154,7 +153,7 @@ def run(
     **build_overrides,
 ) -> dict:
     """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
-    each; writes and returns the report of ``pipeline_common.run_scenes``. ``scenes`` defaults to those found
+    each; writes and returns the report of ``datasets.run_scenes``. ``scenes`` defaults to those found
     under ``dataset_root``; ``gaussians`` is a path with ``{scene}`` or a mapping scene -> path."""
     if gt_source not in GT_SOURCES:
         raise InputFileError(f"unknown ground truth {gt_source!r}; use one of {', '.join(GT_SOURCES)}")

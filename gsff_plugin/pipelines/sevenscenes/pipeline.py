@@ -27,13 +27,13 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-from gsff_plugin.adapters.hloc_io import write_query_list
 
 from gsff_plugin import logger
+from gsff_plugin.adapters.hloc_io import write_query_list
 from gsff_plugin.errors import InputFileError, NameMismatchError
+from gsff_plugin.eval import readers
 
-from . import readers
-from .pipeline_common import (
+from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
@@ -276,7 +276,7 @@ def run(
     **build_overrides,
 ) -> dict:
     """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
-    each; writes and returns the report of ``pipeline_common.run_scenes``. ``scenes`` defaults to those found
+    each; writes and returns the report of ``datasets.run_scenes``. ``scenes`` defaults to those found
     under ``dataset_root``; ``gaussians`` and ``train_model`` are paths with ``{scene}`` (or a mapping)."""
     scenes = list(scenes) if scenes else available_scenes(dataset_root)
     if not scenes:

@@ -1,4 +1,4 @@
-"""Dataset pipelines (eval.cambridge, eval.sevenscenes, eval.pipeline_common) on tiny fake datasets in the original
+"""Dataset pipelines (pipelines: cambridge, sevenscenes, datasets) on tiny fake datasets in the original
 layouts: the prepared COLMAP models and query lists against hand computations, the table and JSON against errors
 put into fake localizer output, and (slow) the real build and localizer on a synthetic scene."""
 
@@ -15,11 +15,14 @@ import numpy as np
 import pycolmap
 import pytest
 from gsff_plugin.adapters.hloc_io import read_query_list
-from gsff_plugin.eval import cambridge, metrics, pipeline_common, readers, sevenscenes
+from gsff_plugin.eval import metrics, readers
 from shared_data import DATA
 
 from gsff_plugin.cli import main
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.pipelines import datasets as pipeline_common
+from gsff_plugin.pipelines.cambridge import pipeline as cambridge
+from gsff_plugin.pipelines.sevenscenes import pipeline as sevenscenes
 
 STAIRS_SAMPLE = DATA / "real" / "7scenes_stairs_sample"
 DSLAM_PGT = DATA / "pgt_7scenes" / "pgt" / "dslam" / "7scenes"
