@@ -41,14 +41,14 @@ from pathlib import Path
 import numpy as np
 from gsff_plugin.adapters import load_image, load_views, read_image
 from gsff_plugin.adapters.atomic import atomic_write_text
-from gsff_plugin.adapters.real_scenes import (
+from gsff_plugin.eval.metrics import PoseErrors, Threshold, compute_errors, recall, summarize
+from real_scenes import (
     SceneFiles,
     prepare_lund_door,
     prepare_snowmiku,
     prepare_snowmiku_colmap,
     read_scene,
 )
-from gsff_plugin.eval.metrics import PoseErrors, Threshold, compute_errors, recall, summarize
 
 from gsff_plugin import logger
 from gsff_plugin.baselines.nn_upsampling import select_nn_upsampled
@@ -132,7 +132,7 @@ def source_digest(*modules) -> str:
 def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
     """The scene folder(s) of ``spec`` in ``work`` (made once per version of the code that makes them, then
     reused): one per lund_door fold."""
-    import gsff_plugin.adapters.real_scenes as real_scenes
+    import real_scenes
 
     import gsff_plugin.synthetic as synthetic_package
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 from gsff_plugin.adapters import load_gaussians, load_views, read_reconstruction
-from gsff_plugin.adapters.real_scenes import (
+from real_scenes import (
     drop_isolated_points,
     held_out,
     poses_from_inria_cameras,

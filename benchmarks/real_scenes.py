@@ -33,15 +33,14 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import torch
+from gsff_plugin.adapters.atomic import atomic_folder
+from gsff_plugin.adapters.colmap import read_reconstruction
+from gsff_plugin.adapters.hloc_io import read_query_list, read_results, write_query_list, write_results
+from gsff_plugin.adapters.ply import write_ply
+from gsff_plugin.adapters.points_init import gaussians_from_points3d, knn_distances
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError, NameMismatchError
-
-from .atomic import atomic_folder
-from .colmap import read_reconstruction
-from .hloc_io import read_query_list, read_results, write_query_list, write_results
-from .ply import write_ply
-from .points_init import gaussians_from_points3d, knn_distances
 
 DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 """``shared/data/real`` beside the project checkout."""
@@ -281,11 +280,11 @@ def prepare_snowmiku(
     ``map_every``: only every ``map_every``-th training photo (sorted) goes into the model (lighter maps)."""
     import tempfile
 
+    from gsff_plugin.adapters.colmap import load_views
+    from gsff_plugin.adapters.images import load_image
+
     from gsff_plugin.features import get_extractor
     from gsff_plugin.pipelines.sfm_map import build_sfm_map
-
-    from .colmap import load_views
-    from .images import load_image
 
     data_dir = Path(data_dir)
     images_dir = _require(data_dir / "input_640x480", "the 640x480 photos")
