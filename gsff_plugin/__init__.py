@@ -1,16 +1,14 @@
 """gsff-plugin: SplitGS-Loc / PlugGS-Loc localization maps from trained 3D Gaussian Splatting.
 
-The method lives in this package and works on plain torch tensors; file formats and outside toolkits
-(pycolmap, plyfile, h5py) live in ``gsff_plugin.adapters``; scoring lives in ``gsff_plugin.eval``.
+The method (the core) lives in this package and works on plain torch tensors; file formats and outside toolkits
+(pycolmap, plyfile, h5py, images) live in ``gsff_plugin.adapters``; ``gsff_plugin.pipelines`` wires the two
+(``build_map``, ``localize``, ``localize_image``, the dataset pipelines); scoring lives in ``gsff_plugin.eval``.
+
+The core modules import this package for ``logger``, so it imports nothing when it loads: the public API below is
+imported on first use (module ``__getattr__``, PEP 562).
 """
 
 import logging
-import os
-
-# OpenMP threads that spin while waiting make torch on a busy CPU several times slower (measured: one 1M-Gaussian
-# view 20 s with spinning threads, 2.6 s passive). Takes effect only if torch is not imported yet; a user's own
-# setting wins.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 
@@ -21,3 +19,32 @@ if not logger.handlers:
     logger.addHandler(_handler)
     logger.setLevel(logging.INFO)
     logger.propagate = False
+
+__all__ = [
+    "BuildConfig",
+    "GSFFMap",
+    "LocalizationResult",
+    "LocalizerConfig",
+    "build_map",
+    "localize",
+    "localize_image",
+    "read_map",
+    "run_demo",
+]
+
+
+def __getattr__(name: str):
+    """The public API names of ``__all__``, imported on first use."""
+    if name not in __all__:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from .adapters.map_io import read_map
+    from .config import BuildConfig
+    from .gsff_map import GSFFMap
+    from .pipelines.build import build_map
+    from .pipelines.demo import run_demo
+    from .pipelines.localize import LocalizationResult, LocalizerConfig, localize, localize_image
+
+    api = {"read_map": read_map, "BuildConfig": BuildConfig, "GSFFMap": GSFFMap, "build_map": build_map,
+           "run_demo": run_demo, "LocalizationResult": LocalizationResult, "LocalizerConfig": LocalizerConfig,
+           "localize": localize, "localize_image": localize_image}
+    return api[name]

@@ -1,14 +1,16 @@
 """Test session set-up and the expensive fixtures shared by several test modules.
 
-Importing the package first sets its OpenMP wait policy before torch loads. The demo's synthetic scene and the
+OpenMP threads wait passively (set before torch loads, as the ``gsff`` command does). The demo's synthetic scene and the
 demo run (scene -> SplitGS-Loc map -> localized queries) are made once per session.
 """
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
-import gsff_plugin  # noqa: F401  (sets OMP_WAIT_POLICY=PASSIVE unless the environment says otherwise)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # the environment's own setting wins
 
 
 @pytest.fixture(scope="session")
