@@ -10,6 +10,7 @@ COLMAP at +0.5: the matrices handed to OpenCV have their principal point moved b
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -76,3 +77,19 @@ def _maps(
     map_x.setflags(write=False)
     map_y.setflags(write=False)
     return map_x, map_y
+
+
+def load_texture_images(paths: Sequence[str | Path], max_size: int = 1024) -> list[torch.Tensor]:
+    """Read photos to ``(3, H, W)`` float32 RGB textures in [0, 1], longest edge at most ``max_size``."""
+    textures = []
+    for path in paths:
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise InputFileError(f"{path}: cannot read it as an image; give PNG or JPEG files as texture_images")
+        h, w = bgr.shape[:2]
+        scale = min(1.0, max_size / max(h, w))
+        if scale < 1.0:
+            bgr = cv2.resize(bgr, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+        rgb = torch.from_numpy(bgr[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
+        textures.append(rgb.contiguous())
+    return textures

@@ -12,6 +12,7 @@ import pycolmap
 import pytest
 import torch
 from gsff_plugin.adapters import load_views, read_ply, read_query_list, read_results
+from gsff_plugin.adapters.images import load_texture_images
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.cli import main
@@ -23,7 +24,7 @@ from gsff_plugin.synthetic.cameras import NEAR, centres, intrinsics, look_at, vi
 from gsff_plugin.synthetic.imaging import degrade, gaussian_blur
 from gsff_plugin.synthetic.layouts import room_layout, texture_surfaces
 from gsff_plugin.synthetic.surfaces import BOX_FACES, Rect, Sphere, box, raycast
-from gsff_plugin.synthetic.textures import STYLES, load_texture_images, procedural_texture
+from gsff_plugin.synthetic.textures import STYLES, procedural_texture
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 LUND_IMAGE = DATA / "lund_door" / "images" / "DSC_0001.JPG"

@@ -42,6 +42,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from .. import logger
+    from ..adapters.images import load_texture_images
     from ..adapters.synthetic_io import write_scene
     from ..errors import OutputExistsError
     from ..synthetic import make_scene
@@ -57,7 +58,7 @@ def run(args) -> int:
         num_query=args.num_query,
         size=tuple(args.size) if args.size else None,
         num_gaussians=args.num_gaussians,
-        texture_images=args.texture_images,
+        texture_images=load_texture_images(args.texture_images) if args.texture_images else (),
         artefacts=not args.no_artefacts,
         device=args.device,
     )

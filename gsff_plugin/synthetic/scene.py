@@ -30,7 +30,6 @@ from .layouts import LAYOUTS, Layout, random_frame, texture_surfaces
 from .presets import NO_ARTEFACTS, Preset, get_preset
 from .splats import flat_gaussians, transform_gaussians, with_sh_degree
 from .surfaces import Surface, SurfaceSamples, sample_points, total_area
-from .textures import load_texture_images
 
 _STAGES = ("layout", "textures", "splats", "artefacts", "train", "query", "points", "frame", "shuffle", "degrade")
 
@@ -174,7 +173,7 @@ def make_scene(
     size: tuple[int, int] | None = None,
     *,
     num_gaussians: int | None = None,
-    texture_images: Sequence[str | Path] = (),
+    texture_images: Sequence[torch.Tensor] = (),
     artefacts: bool = True,
     render: bool = True,
     device: str | torch.device = "cpu",
@@ -182,13 +181,13 @@ def make_scene(
     """A synthetic scene from a preset name ("indoor", "outdoor", "tiny") or a ``Preset``.
 
     ``num_train``/``num_query``/``size`` (width, height)/``num_gaussians`` override the preset;
-    ``texture_images``: photos used on posters and on every third surface; ``artefacts=False`` leaves only
+    ``texture_images``: photos ``(3,H,W)`` float in [0, 1] (``adapters.images.load_texture_images``) used
+    on posters and on every third surface; ``artefacts=False`` leaves only
     the clean surface splats; ``render=False`` skips the images (views and Gaussians only); ``device``: where
     the rasterizer runs. Deterministic for a given seed (on one device).
     """
     preset = _resolve(preset, num_train, num_query, size, num_gaussians, artefacts)
-    photos = load_texture_images(texture_images) if texture_images else ()
-    layout, surfaces, gaussians, labels, spacing = _build_gaussians(preset, seed, photos)
+    layout, surfaces, gaussians, labels, spacing = _build_gaussians(preset, seed, tuple(texture_images))
 
     K = intrinsics(preset.width, preset.height, preset.hfov_deg)
     train = train_poses(layout, preset.num_train, stage_generator(seed, "train"))

@@ -13,13 +13,9 @@ regions look the same.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
-
-from ..errors import InputFileError
 
 STYLES = ("leaves", "tiles", "bricks", "noise", "facade")
 """Procedural styles ``procedural_texture`` knows."""
@@ -233,24 +229,6 @@ def procedural_texture(generator: torch.Generator, height: int, width: int, styl
     if style not in _STYLE_FUNCTIONS:
         raise ValueError(f"unknown texture style {style!r}; choose one of {STYLES}")
     return _STYLE_FUNCTIONS[style](generator, height, width).clamp(0.0, 1.0).contiguous()
-
-
-def load_texture_images(paths: Sequence[str | Path], max_size: int = 1024) -> list[torch.Tensor]:
-    """Read photos to ``(3, H, W)`` float32 RGB textures in [0, 1], longest edge at most ``max_size``."""
-    import cv2  # lazy: the method's modules do not import cv2 at module level
-
-    textures = []
-    for path in paths:
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise InputFileError(f"{path}: cannot read it as an image; give PNG or JPEG files as texture_images")
-        h, w = bgr.shape[:2]
-        scale = min(1.0, max_size / max(h, w))
-        if scale < 1.0:
-            bgr = cv2.resize(bgr, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-        rgb = torch.from_numpy(bgr[..., ::-1].copy()).permute(2, 0, 1).float() / 255.0
-        textures.append(rgb.contiguous())
-    return textures
 
 
 def crop_texture(generator: torch.Generator, photo: torch.Tensor, height: int, width: int) -> torch.Tensor:
