@@ -2,13 +2,12 @@
 
 Arrays are numpy (torch tensors are accepted and converted). Pixel coordinates are COLMAP's: the centre of
 pixel (x, y) is (x + 0.5, y + 0.5). Poses are world-to-camera. The map is treated as immutable once made.
-Files: ``gsff_plugin.adapters.map_io`` writes and reads the map folder (``GSFFMap.load``).
+Files: ``gsff_plugin.adapters.map_io`` writes (``write_map``) and reads (``read_map``) the map folder.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -206,12 +205,3 @@ class GSFFMap:
         if key not in cache:
             cache[key] = prepare_map(torch.from_numpy(self.descriptors).to(device))
         return cache[key]
-
-    @classmethod
-    def load(
-        cls, folder: str | Path, expected_extractor: str | None = None, with_tracks: bool = True
-    ) -> GSFFMap:
-        """Read a map folder written by ``gsff build`` (see ``adapters.map_io.read_map``)."""
-        from .adapters.map_io import read_map
-
-        return read_map(folder, expected_extractor=expected_extractor, with_tracks=with_tracks)

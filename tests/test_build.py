@@ -26,13 +26,13 @@ def test_demo_localizes_every_query_within_5cm_5deg(demo_run):
 
 def test_exported_model_tracks_are_argmax_pixels_inside_the_gaussians_footprint(demo_run):
     from gsff_plugin.adapters import load_gaussians
+    from gsff_plugin.adapters.map_io import read_map
 
     from gsff_plugin import raster
-    from gsff_plugin.gsff_map import GSFFMap
     from gsff_plugin.splitting import split_gaussians
 
     out_dir, _ = demo_run
-    gsff_map = GSFFMap.load(out_dir / "map")
+    gsff_map = read_map(out_dir / "map")
     rec = pycolmap.Reconstruction(out_dir / "map" / "sparse")
     assert rec.num_points3D() == len(gsff_map) > 0
     assert sorted(rec.points3D) == sorted(gsff_map.point_ids.tolist())

@@ -186,7 +186,7 @@ def test_build_json_records_config_stats_and_counts(written):
 
 def test_read_map_round_trip(written):
     gsff_map, folder = written
-    loaded = GSFFMap.load(folder, expected_extractor="aliked-n16")
+    loaded = read_map(folder, expected_extractor="aliked-n16")
     for name in ("point_ids", "xyz", "scores", "parent_ids", "rgb"):
         np.testing.assert_array_equal(getattr(loaded, name), getattr(gsff_map, name), err_msg=name)
     assert loaded.descriptors.dtype == np.float32

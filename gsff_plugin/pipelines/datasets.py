@@ -27,6 +27,7 @@ import pycolmap
 
 from gsff_plugin import logger
 from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
+from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
 from gsff_plugin.eval import metrics, report
 
@@ -202,10 +203,8 @@ def run_localize(map_dir, queries_path, images_dir, out_results_path, config=Non
 def _map(prepared: PreparedScene, gaussians_path: Path, map_dir: Path, method: str, device: str, overwrite: bool,
          build_overrides: Mapping):
     if map_dir.exists() and not overwrite:
-        from gsff_plugin.gsff_map import GSFFMap
-
         logger.info("%s: reusing the map %s (pass overwrite to rebuild it)", prepared.scene, map_dir)
-        return GSFFMap.load(map_dir, with_tracks=False)
+        return read_map(map_dir, with_tracks=False)
     return run_build(prepared.model_dir, prepared.images_dir, gaussians_path, map_dir, method=method, device=device,
                      overwrite=overwrite, **build_overrides)
 

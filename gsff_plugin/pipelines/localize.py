@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..adapters.map_io import read_map
 from ..devices import resolve_device
 from ..errors import GSFFError, InvalidConfigError, MapFormatError
 from ..features import get_extractor
@@ -241,7 +242,7 @@ def localize(
 
     config = config or LocalizerConfig()
     device = resolve_device(device)
-    gsff_map = GSFFMap.load(map_dir, with_tracks=False)
+    gsff_map = read_map(map_dir, with_tracks=False)
     if len(gsff_map) == 0:
         raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
     if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
