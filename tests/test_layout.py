@@ -1,0 +1,133 @@
+"""The layering of docs/ARCHITECTURE.md, checked on every module's imports at any level (parsed with ``ast``).
+
+Layers: the core (method modules of ``gsff_plugin``: tensors only), the adapters (``gsff_plugin.adapters``, every
+format) and eval (``gsff_plugin.eval``: readers, metrics, reports, plots) import the core; the pipelines
+(``gsff_plugin.pipelines``) import all three; the CLI sits on top. ``python tests/test_layout.py`` prints each
+module's layer and the project modules it imports.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_DIRS = {"gsff_plugin": ROOT / "gsff_plugin", "gsff_plugin.adapters": ROOT / "adapters",
+                "gsff_plugin.eval": ROOT / "eval"}
+FORMAT_LIBRARIES = ("pycolmap", "plyfile", "h5py", "cv2")
+"""Outside formats and toolkits: only the adapters and above import them."""
+FORBIDDEN = {
+    "core": ("gsff_plugin.adapters", "gsff_plugin.pipelines", "gsff_plugin.cli", "gsff_plugin.eval",
+             *FORMAT_LIBRARIES),
+    "adapters": ("gsff_plugin.pipelines", "gsff_plugin.cli", "gsff_plugin.eval"),
+    "eval": ("gsff_plugin.pipelines", "gsff_plugin.cli"),
+    "pipelines": ("gsff_plugin.cli",),
+    "api": (),
+    "cli": (),
+}
+PACKAGE_NAMES = {"logger", "__version__"}
+"""What a module below the API may take from ``gsff_plugin`` itself (defined there, importing nothing)."""
+
+
+def modules() -> dict[str, Path]:
+    """Dotted module name -> source file, for every module of the distribution."""
+    found = {}
+    for package, folder in PACKAGE_DIRS.items():
+        for path in sorted(folder.rglob("*.py")):
+            parts = path.relative_to(folder).with_suffix("").parts
+            name = ".".join((package, *(parts[:-1] if parts[-1] == "__init__" else parts)))
+            if package == "gsff_plugin" and name.startswith(("gsff_plugin.adapters", "gsff_plugin.eval")):
+                continue
+            found[name] = path
+    return found
+
+
+def layer(name: str) -> str:
+    """The layer of a module of the distribution."""
+    for prefix, kind in (("gsff_plugin.adapters", "adapters"), ("gsff_plugin.eval", "eval"),
+                         ("gsff_plugin.pipelines", "pipelines"), ("gsff_plugin.cli", "cli"),
+                         ("gsff_plugin.__main__", "cli")):
+        if name == prefix or name.startswith(prefix + "."):
+            return kind
+    return "api" if name == "gsff_plugin" else "core"
+
+
+def imports(name: str, path: Path) -> list[tuple[int, str, bool]]:
+    """``(line, imported module, at module level)`` for every import statement of the module, at any depth.
+
+    ``from X import y`` counts as importing ``X.y`` when that is a module of the distribution, else as taking
+    name ``y`` of ``X`` (reported as ``X:y``)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    top = {id(node) for node in tree.body}
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, alias.name, id(node) in top) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            source = importlib.util.resolve_name("." * node.level + (node.module or ""), package)
+            for alias in node.names:
+                target = f"{source}.{alias.name}"
+                found.append((node.lineno, target if target in MODULES else f"{source}:{alias.name}",
+                              id(node) in top))
+    return found
+
+
+MODULES = modules()
+
+
+def violations() -> list[str]:
+    """One line per import that points the wrong way."""
+    wrong = []
+    for name, path in MODULES.items():
+        kind = layer(name)
+        for line, target, _ in imports(name, path):
+            module, _, taken = target.partition(":")
+            where = f"{path.relative_to(ROOT)}:{line}: {kind} module {name}"
+            if any(module == f or module.startswith(f + ".") for f in FORBIDDEN[kind]):
+                wrong.append(f"{where} imports {module}")
+            elif kind not in ("api", "cli") and module == "gsff_plugin" and taken not in PACKAGE_NAMES:
+                wrong.append(f"{where} takes {taken} from gsff_plugin (only {sorted(PACKAGE_NAMES)})")
+    return wrong
+
+
+def test_every_module_is_found_and_has_a_layer():
+    layers = {layer(name) for name in MODULES}
+    assert layers == {"api", "core", "adapters", "eval", "pipelines", "cli"}
+    assert layer("gsff_plugin.pipelines.build") == "pipelines" and layer("gsff_plugin.sampling") == "core"
+    assert "gsff_plugin.adapters.map_io" in MODULES and "gsff_plugin.eval.metrics" in MODULES
+
+
+def test_imports_point_one_way():
+    assert violations() == []
+
+
+def test_the_check_sees_imports_inside_functions(tmp_path):
+    # a core module importing an adapter or pycolmap inside a function is found, with its line
+    source = tmp_path / "probe.py"
+    source.write_text("import torch\n\n\ndef f():\n    import pycolmap\n    from .adapters import map_io\n"
+                      "    from . import logger, build_map\n")
+    found = imports("gsff_plugin.probe", source)
+    assert found == [(1, "torch", True), (5, "pycolmap", False), (6, "gsff_plugin.adapters.map_io", False),
+                     (7, "gsff_plugin:logger", False), (7, "gsff_plugin:build_map", False)]
+
+
+def test_importing_the_package_leaves_the_host_alone():
+    # no OpenMP setting put into the host's environment, no torch loaded; the API resolves on use
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    probe = ("import os, sys, gsff_plugin; print('OMP_WAIT_POLICY' in os.environ, 'torch' in sys.modules); "
+             "from gsff_plugin.pipelines.build import build_map; from gsff_plugin.pipelines.localize import localize; "
+             "print(gsff_plugin.build_map is build_map, gsff_plugin.localize is localize)")
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False", "True", "True"]
+
+
+if __name__ == "__main__":
+    for name, path in MODULES.items():
+        project = sorted({t.partition(":")[0] for _, t, _ in imports(name, path)
+                          if t.startswith("gsff_plugin") and t.partition(":")[0] != "gsff_plugin"})
+        print(f"{layer(name):<10} {name:<42} {' '.join(m.removeprefix('gsff_plugin.') for m in project)}")
