@@ -5,7 +5,6 @@ database (as ``colmap point_triangulator`` reads them), and ``pycolmap.triangula
 (merging and completing them across pairs), filters them (reprojection error, triangulation angle, COLMAP's
 defaults: 4 px, 1.5 deg, two-view tracks dropped) and refines the points with the poses held constant.
 
-pycolmap is imported inside the function only (the method package never imports it at module level).
 Keypoints are in COLMAP's pixel convention (centre of pixel (x, y) at (x + 0.5, y + 0.5)), which is also the
 convention of COLMAP's database.
 """
@@ -19,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
 from gsff_plugin.views import View
 
@@ -49,8 +49,6 @@ class Tracks:
 
 @contextlib.contextmanager
 def _quiet_colmap():
-    import pycolmap
-
     level = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = 2  # warnings and errors only
     try:
@@ -73,8 +71,6 @@ def triangulate_known_poses(
     ``max_reprojection_error`` (px) and ``ignore_two_view_tracks`` are COLMAP's triangulation and filtering
     settings. Poses are not changed.
     """
-    import pycolmap
-
     if len(keypoints) != len(views):
         raise ValueError(f"{len(keypoints)} keypoint arrays for {len(views)} views: give one per view")
     options = pycolmap.IncrementalPipelineOptions()
@@ -101,7 +97,6 @@ def triangulate_known_poses(
 
 def _posed_reconstruction(views: Sequence[View]):
     """A pycolmap Reconstruction with one PINHOLE camera per view (id = index + 1) at its pose."""
-    import pycolmap
 
     reconstruction = pycolmap.Reconstruction()
     for index, view in enumerate(views):
@@ -120,7 +115,6 @@ def _posed_reconstruction(views: Sequence[View]):
 
 def _write_database(path: Path, reconstruction, keypoints, matches) -> None:
     """The COLMAP database the triangulator reads: rigs, cameras, frames, images, keypoints, inlier matches."""
-    import pycolmap
 
     database = pycolmap.Database.open(str(path))
     try:

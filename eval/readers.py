@@ -25,6 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import torch
 from gsff_plugin.adapters import hloc_io
 
@@ -170,7 +171,6 @@ def read_cambridge(path: str | Path) -> dict[str, np.ndarray]:
 
 def read_colmap(path: str | Path) -> dict[str, np.ndarray]:
     """The registered images of a COLMAP model folder (binary or text) as ``{name: (4,4) cam_from_world}``."""
-    import pycolmap
 
     path = Path(path)
     if not ((path / "images.bin").is_file() or (path / "images.txt").is_file()):

@@ -15,16 +15,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 
+from . import raster
 from .gaussians import Gaussians
 from .progress import progress
+from .raster import ViewHits
 from .views import View
-
-if TYPE_CHECKING:
-    from .raster import ViewHits
 
 INT32_MAX = 2**31 - 1
 
@@ -183,7 +181,6 @@ def aggregate_weights(
 
     View ids are the positions in ``views``; the sets are built on the Gaussians' device.
     """
-    from . import raster
 
     def hits_per_view() -> Iterable[tuple[int, ViewHits]]:
         bar = progress(views, desc="weight aggregation", total=len(views), unit="view")

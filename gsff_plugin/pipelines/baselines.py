@@ -12,6 +12,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from .. import logger
+from ..adapters import load_gaussians, load_image, load_views
+from ..adapters.map_io import write_map
 from ..config import BuildConfig
 from ..devices import resolve_device
 from ..features import get_extractor
@@ -40,8 +42,6 @@ def build_baseline(
 
     ``stats['total_seconds']`` is the mapping time from loading the inputs to the finished map (not writing).
     """
-    from ..adapters import load_gaussians, load_image, load_views
-
     start = time.perf_counter()
     device = resolve_device(device)
     views = load_views(colmap_dir, images_dir, max_size=config.max_size)
@@ -59,7 +59,5 @@ def build_baseline(
     logger.info("%s map: %d points, %.2f MB, %.1f s", name, len(gsff_map), gsff_map.size_mb(),
                 gsff_map.stats["total_seconds"])
     if out_dir is not None:
-        from ..adapters.map_io import write_map
-
         write_map(gsff_map, out_dir, overwrite=overwrite)
     return gsff_map

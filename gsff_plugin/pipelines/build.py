@@ -13,10 +13,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
 from .. import __version__, logger
+from ..adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
+from ..adapters.map_io import write_map
 from ..config import BuildConfig
 from ..devices import resolve_device
 from ..errors import InputFileError, OutputExistsError
@@ -91,9 +94,6 @@ def build_map(
     Every input is checked before any heavy work: the images must exist and be readable, the output folder
     must not exist (unless ``overwrite``), the Gaussians must be valid and in the COLMAP frame.
     """
-    from ..adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
-    from ..adapters.map_io import write_map
-
     start = time.perf_counter()
     config = config or BuildConfig.preset(method, **{k: v for k, v in config_overrides.items() if v is not None})
     device = resolve_device(device)
@@ -137,8 +137,6 @@ def build_map(
 
 def check_readable(views: list[View]) -> None:
     """Raise one InputFileError listing the view images that no decoder can open (before any heavy work)."""
-    import cv2
-
     unreadable = [str(v.image_path) for v in views if not cv2.haveImageReader(str(v.image_path))]
     if unreadable:
         shown = ", ".join(unreadable[:10]) + (f" and {len(unreadable) - 10} more" if len(unreadable) > 10 else "")

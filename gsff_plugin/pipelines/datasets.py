@@ -27,9 +27,13 @@ import pycolmap
 
 from gsff_plugin import logger
 from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
+from gsff_plugin.adapters.colmap import read_reconstruction
+from gsff_plugin.adapters.images import read_rgb
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
 from gsff_plugin.eval import metrics, report
+from gsff_plugin.pipelines.build import build_map
+from gsff_plugin.pipelines.localize import localize
 
 MODEL_DIR = "model_train"
 QUERY_LIST = "query_list_with_intrinsics.txt"
@@ -66,7 +70,6 @@ def image_size(path: str | Path) -> tuple[int, int]:
         raise InputFileError(f"{path}: cannot read the image ({error})") from error
     if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
         return struct.unpack(">II", head[16:24])
-    from gsff_plugin.adapters.images import read_rgb
 
     height, width = read_rgb(path).shape[:2]
     return width, height
@@ -124,7 +127,6 @@ def write_training_model(
     ``out_dir``, cameras rescaled to the size of their image files (:func:`scaled_camera`). The other images are
     de-registered as COLMAP does (their observations leave the tracks; points left with fewer than two go), so
     they are not written. ``out_dir`` is replaced atomically. Returns the number of images written."""
-    from gsff_plugin.adapters.colmap import read_reconstruction
 
     reconstruction = read_reconstruction(source_dir)
     registered = {image.name: image for image in reconstruction.images.values() if image.has_pose}
@@ -186,16 +188,14 @@ def scene_gaussians(gaussians: str | Path | Mapping[str, str | Path], scene: str
 
 def run_build(colmap_dir, images_dir, gaussians_path, out_dir, method="split", device="auto", overwrite=False,
               **config_overrides):
-    """``gsff_plugin.pipelines.build.build_map`` (imported on use): builds and writes the map, returns the GSFFMap."""
-    from gsff_plugin.pipelines.build import build_map
+    """``build.build_map``: builds and writes the map, returns the GSFFMap (the tests replace it)."""
 
     return build_map(colmap_dir, images_dir, gaussians_path, out_dir, method=method, device=device,
                      overwrite=overwrite, **config_overrides)
 
 
 def run_localize(map_dir, queries_path, images_dir, out_results_path, config=None, device="auto"):
-    """``pipelines.localize.localize`` (imported on use): writes hloc results, returns LocalizationResults."""
-    from gsff_plugin.pipelines.localize import localize
+    """``localize.localize``: writes hloc results, returns LocalizationResults (the tests replace it)."""
 
     return localize(map_dir, queries_path, images_dir, out_results_path, config=config, device=device)
 

@@ -10,6 +10,13 @@ import time
 from pathlib import Path
 
 from .. import logger
+from ..adapters import read_results
+from ..adapters.atomic import atomic_write_text
+from ..adapters.synthetic_io import write_scene
+from ..eval.metrics import compute_errors, summarize
+from ..synthetic import make_scene
+from .build import build_map
+from .localize import localize
 
 DEMO_PRESET = "demo"
 """The tiny room at the working resolution of real maps (640x480, 100k Gaussians): about 1-2 minutes on 2 cores."""
@@ -22,14 +29,6 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses. ``scene``:
     an already made ``SyntheticScene`` to use instead of ``make_scene(preset, seed)``.
     """
-    from ..adapters import read_results
-    from ..adapters.atomic import atomic_write_text
-    from ..adapters.synthetic_io import write_scene
-    from ..eval.metrics import compute_errors, summarize
-    from ..synthetic import make_scene
-    from .build import build_map
-    from .localize import localize
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     scene_dir, map_dir, results_path = out_dir / "scene", out_dir / "map", out_dir / "results.txt"

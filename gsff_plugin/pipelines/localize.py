@@ -18,16 +18,22 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import torch
 
 from .. import logger
+from ..adapters.atomic import atomic_write_text
+from ..adapters.hloc_io import read_query_list, write_results
+from ..adapters.images import read_image
 from ..adapters.map_io import read_map
+from ..adapters.pose import estimate_pose
 from ..devices import resolve_device
 from ..errors import GSFFError, InvalidConfigError, MapFormatError
 from ..features import get_extractor
 from ..gsff_map import GSFFMap
 from ..matching import many_to_one_count, match_descriptors
 from ..progress import progress
+from ..refinement import refine_correspondences
 from ..views import working_size
 
 REFERENCE_EDGE = 640
@@ -118,8 +124,6 @@ class LocalizationResult:
 
 def _resize_to_map(image: torch.Tensor, camera, max_size: int):
     """Resize a (3,H,W) image to the map's working resolution and return it with a rescaled copy of ``camera``."""
-    import pycolmap
-
     height, width = image.shape[1:]
     if (camera.width, camera.height) != (width, height):
         raise GSFFError(
@@ -148,8 +152,6 @@ def localize_image(
     the map's extractor; each keypoint is matched to its nearest map descriptor by cosine; the pose comes from
     pycolmap's RANSAC + refinement with COLMAP-convention points.
     """
-    from ..adapters.pose import estimate_pose
-
     config = config or LocalizerConfig()
     extractor = get_extractor(gsff_map.extractor, device)
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
@@ -203,9 +205,6 @@ def _at_working_size(pixels_at_reference: float, camera) -> float:
 def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, map_descriptors: torch.Tensor,
             camera, config: LocalizerConfig) -> None:
     """Rounds of dense refinement of ``result``'s pose, in place; a round that fails keeps the pose before it."""
-    from ..adapters.pose import estimate_pose
-    from ..refinement import refine_correspondences
-
     for _ in range(config.refine_iterations):
         refined = refine_correspondences(
             dense, gsff_map.xyz, map_descriptors, camera, result.cam_from_world,
@@ -236,10 +235,6 @@ def localize(
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results."""
-    from ..adapters.atomic import atomic_write_text
-    from ..adapters.hloc_io import read_query_list, write_results
-    from ..adapters.images import read_image
-
     config = config or LocalizerConfig()
     device = resolve_device(device)
     gsff_map = read_map(map_dir, with_tracks=False)

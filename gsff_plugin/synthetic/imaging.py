@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from ..gaussians import Gaussians
 from ..progress import progress
+from ..raster import render
 from ..views import View
 
 
@@ -18,8 +19,6 @@ def render_views(
 ) -> list[torch.Tensor]:
     """One rendered (3, H, W) image per view (the rasterizer's ``render``, on the Gaussians' device, returned
     on the CPU)."""
-    from ..raster import render
-
     return [
         render(gaussians, v.K, v.cam_from_world, v.width, v.height, background)[0].cpu()
         for v in progress(views, desc=desc, unit="view")

@@ -22,6 +22,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from gsff_plugin import logger
+from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.hloc_io import write_query_list
 from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.eval import readers
@@ -48,7 +49,6 @@ DATASET_NAME = "Cambridge Landmarks"
 def query_cameras(empty_all: str | Path, names: list[str], images_dir: str | Path) -> list:
     """``(name, pycolmap.Camera)`` per query: its camera in the COLMAP model ``empty_all`` rescaled to the size of
     its image file under ``images_dir``."""
-    from gsff_plugin.adapters.colmap import read_reconstruction
 
     reconstruction = read_reconstruction(empty_all)
     images = {image.name: image for image in reconstruction.images.values()}
