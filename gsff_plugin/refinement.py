@@ -15,6 +15,7 @@ Poses are world-to-camera 4x4 arrays.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -23,6 +24,19 @@ NEAR_PLANE = 1e-6
 """Points with a camera-frame depth at or below this (in map units) are behind the camera and skipped."""
 CHUNK_POINTS = 4096
 """Map points scored at once: ``CHUNK_POINTS * (2 radius + 1)^2 * D`` floats (53 MB for radius 2, D 128)."""
+
+
+class QueryCamera(Protocol):
+    """What refinement needs of a query camera; a ``pycolmap.Camera`` is one (the method never imports pycolmap).
+
+    ``width`` x ``height`` px; ``img_from_cam(points (N, 3), check_cheirality)`` -> ``(N, 2)`` COLMAP pixels of
+    camera-frame points, its distortion included.
+    """
+
+    width: int
+    height: int
+
+    def img_from_cam(self, points: np.ndarray, check_cheirality: bool = ...) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -37,7 +51,7 @@ class RefinedMatches:
         return int(self.map_idx.shape[0])
 
 
-def project_points(xyz: np.ndarray, camera, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_points(xyz: np.ndarray, camera: QueryCamera, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """COLMAP pixels ``(N, 2)`` of world points ``xyz (N, 3)`` through the pycolmap ``camera`` (its distortion
     included) and the indices ``(N,)`` of the points in front of the camera they belong to."""
     in_camera = np.asarray(xyz, dtype=np.float64) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -56,7 +70,7 @@ def refine_correspondences(
     dense: torch.Tensor,
     xyz: np.ndarray,
     map_descriptors: torch.Tensor,
-    camera,
+    camera: QueryCamera,
     cam_from_world: np.ndarray,
     radius: int = 2,
     min_score: float = 0.75,

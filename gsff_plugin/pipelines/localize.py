@@ -122,7 +122,7 @@ class LocalizationResult:
         return record
 
 
-def _resize_to_map(image: torch.Tensor, camera, max_size: int):
+def _resize_to_map(image: torch.Tensor, camera: pycolmap.Camera, max_size: int) -> tuple[torch.Tensor, pycolmap.Camera]:
     """Resize a (3,H,W) image to the map's working resolution and return it with a rescaled copy of ``camera``."""
     height, width = image.shape[1:]
     if (camera.width, camera.height) != (width, height):
@@ -141,7 +141,7 @@ def _resize_to_map(image: torch.Tensor, camera, max_size: int):
 def localize_image(
     gsff_map: GSFFMap,
     image: torch.Tensor,
-    camera,
+    camera: pycolmap.Camera,
     config: LocalizerConfig | None = None,
     name: str = "",
     device: str | torch.device = "cpu",
@@ -197,13 +197,13 @@ def localize_image(
     return result
 
 
-def _at_working_size(pixels_at_reference: float, camera) -> float:
+def _at_working_size(pixels_at_reference: float, camera: pycolmap.Camera) -> float:
     """A pixel threshold given at a ``REFERENCE_EDGE`` longest edge, at ``camera``'s (working) size."""
     return pixels_at_reference * max(camera.width, camera.height) / REFERENCE_EDGE
 
 
 def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, map_descriptors: torch.Tensor,
-            camera, config: LocalizerConfig) -> None:
+            camera: pycolmap.Camera, config: LocalizerConfig) -> None:
     """Rounds of dense refinement of ``result``'s pose, in place; a round that fails keeps the pose before it."""
     for _ in range(config.refine_iterations):
         refined = refine_correspondences(
