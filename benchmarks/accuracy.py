@@ -129,9 +129,9 @@ def source_digest(*modules) -> str:
     return digest.hexdigest()[:8]
 
 
-def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
+def prepare(spec: SceneSpec, work: Path, extractor: str, data: Path) -> list[SceneFiles]:
     """The scene folder(s) of ``spec`` in ``work`` (made once per version of the code that makes them, then
-    reused): one per lund_door fold."""
+    reused): one per lund_door fold. ``data``: the shared data folder (real scenes in ``data/real``)."""
     import real_scenes
 
     import gsff_plugin.synthetic as synthetic_package
@@ -150,15 +150,17 @@ def prepare(spec: SceneSpec, work: Path, extractor: str) -> list[SceneFiles]:
     root = work / "scenes" / source_digest(real_scenes)
     if spec.kind == "lund_door":
         folders = [root / f"lund_door-fold{fold}" for fold in spec.folds]
-        return [read_scene(f) if f.is_dir() else prepare_lund_door(f, fold) for f, fold in zip(folders, spec.folds,
-                                                                                                 strict=True)]
+        return [read_scene(f) if f.is_dir() else prepare_lund_door(f, fold, data / "real" / "lund_door")
+                for f, fold in zip(folders, spec.folds, strict=True)]
     if spec.kind == "snowmiku":
         folder = root / f"snowmiku-every{spec.map_every}-{extractor}"
-        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku(folder, extractor=extractor,
+        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku(folder, data / "real" / "snowmiku",
+                                                                            extractor=extractor,
                                                                             map_every=spec.map_every)]
     if spec.kind == "snowmiku_colmap":
         folder = root / f"snowmiku_colmap-every{spec.map_every}"
-        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku_colmap(folder, map_every=spec.map_every)]
+        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku_colmap(
+            folder, data / "real" / "snowmiku_colmap", map_every=spec.map_every)]
     raise ValueError(f"unknown scene kind {spec.kind!r}")
 
 
@@ -385,7 +387,7 @@ def sweep_configs() -> list[tuple[str, str, BuildConfig | None, dict]]:
 
 
 def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfig) -> str:
-    scenes = prepare(scene_spec, work, args.features)
+    scenes = prepare(scene_spec, work, args.features, args.data)
     shared = SharedDetections(get_extractor(args.features, args.device))
     done: dict[tuple, dict] = {}
     rows = []
@@ -437,6 +439,9 @@ def main() -> None:
     parser.add_argument("--suite", choices=sorted(SUITES), default="full")
     parser.add_argument("--sweep", action="store_true", help="the capacity / tau / beta sweep instead of the suite")
     parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="scene cache and map folders")
+    parser.add_argument("--data", type=Path, default=Path(os.environ.get("GSFF_DATA", "../shared/data")),
+                        help="the shared data folder, real scenes in its real/ (default: $GSFF_DATA, else "
+                             "../shared/data from the current folder, the project root)")
     parser.add_argument("--out", default=None, help="markdown output (default: <work>/accuracy[-quick|-sweep].md)")
     parser.add_argument("--features", default="aliked-t16", help="one extractor for every row and query")
     parser.add_argument("--device", default="cpu")
@@ -464,7 +469,7 @@ def main() -> None:
     else:
         results, sections = {}, []
         for spec in specs:
-            scenes = prepare(spec, args.work, args.features)
+            scenes = prepare(spec, args.work, args.features, args.data)
             shared = SharedDetections(get_extractor(args.features, args.device))
             results[spec.name] = []
             for row in args.rows:

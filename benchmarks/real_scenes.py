@@ -42,8 +42,6 @@ from gsff_plugin.adapters.points_init import gaussians_from_points3d, knn_distan
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError, NameMismatchError
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
-"""``shared/data/real`` beside the project checkout."""
 QUERY_EVERY = 8
 """Every 8th photo by sorted name is held out (Inria 3DGS's ``llffhold``: indices 0, 8, 16, ...)."""
 NOT_TRAINED = (
@@ -225,7 +223,7 @@ def _require(path: Path, what: str) -> Path:
 
 
 def prepare_lund_door(
-    out_dir: str | Path, query: str | int, data_dir: str | Path = DATA_DIR / "lund_door", overwrite: bool = False
+    out_dir: str | Path, query: str | int, data_dir: str | Path, overwrite: bool = False
 ) -> SceneFiles:
     """One leave-one-out fold of the Lund door: ``query`` (a name or an index into the sorted names) held out,
     the other 11 photos as training views; points3D = ground-truth points seen by >= 2 training photos."""
@@ -263,7 +261,7 @@ def prepare_lund_door(
     return read_scene(out_dir)
 
 
-def snowmiku_camera(data_dir: str | Path = DATA_DIR / "snowmiku") -> pycolmap.Camera:
+def snowmiku_camera(data_dir: str | Path) -> pycolmap.Camera:
     """The SIMPLE_RADIAL camera of the 640x480 snowmiku photos (``distorted_sparse_0/cameras.bin`` rescaled)."""
     cameras = read_cameras_bin(_require(Path(data_dir) / "distorted_sparse_0" / "cameras.bin", "the camera"))
     camera = pycolmap.Camera(next(iter(cameras.values())).todict())
@@ -272,7 +270,7 @@ def snowmiku_camera(data_dir: str | Path = DATA_DIR / "snowmiku") -> pycolmap.Ca
 
 
 def prepare_snowmiku(
-    out_dir: str | Path, data_dir: str | Path = DATA_DIR / "snowmiku", extractor: str = "aliked-n16",
+    out_dir: str | Path, data_dir: str | Path, extractor: str = "aliked-n16",
     device: str = "cpu", max_size: int = 640, map_every: int = 1, overwrite: bool = False,
 ) -> SceneFiles:
     """The distorted snowmiku photos with poses from ``cameras.json``; points3D triangulated from the training
@@ -310,7 +308,7 @@ def prepare_snowmiku(
 
 
 def prepare_snowmiku_colmap(
-    out_dir: str | Path, data_dir: str | Path = DATA_DIR / "snowmiku_colmap", map_every: int = 1,
+    out_dir: str | Path, data_dir: str | Path, map_every: int = 1,
     overwrite: bool = False,
 ) -> SceneFiles:
     """The undistorted snowmiku dataset with its photometrically fitted 3DGS (linked, not copied).
