@@ -4,10 +4,10 @@ Rows (one extractor, one localizer and one RANSAC setting for all; by default th
 sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer sparse``;
 ``--features disk --sample-at centre --localizer default`` measures the project's defaults instead):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
-- Projection+Average (paper Table 3b): ``baselines.select_projection_average`` at PlugGS-Loc's anchor budget;
-- NN upsampling (paper Table 3b): ``baselines.select_nn_upsampled`` with anchors = SplitGS-Loc's map points / 4
+- Projection+Average (paper Table 3b): ``build_map(selector="proj-avg")`` at PlugGS-Loc's anchor budget;
+- NN upsampling (paper Table 3b): ``build_map(selector="nn-upsampling")`` with anchors = SplitGS-Loc's map points / 4
   on the same scene (each chosen parent brings itself and 3 midpoints): maps of about equal size;
-- SfM map (the "HLoc / Active Search" row): ``baselines.build_sfm_map`` on the training views.
+- SfM map (the "HLoc / Active Search" row): ``pipelines.sfm_map.build_sfm_map`` on the training views.
 
 Scenes (prepared once into ``--work`` and reused): synthetic indoor and outdoor scenes (``gsff_plugin.synthetic``,
 several seeds), ``lund_door`` (leave-one-out folds, pooled), ``snowmiku`` (distorted photos, points triangulated
@@ -51,12 +51,9 @@ from real_scenes import (
 )
 
 from gsff_plugin import logger
-from gsff_plugin.baselines.nn_upsampling import select_nn_upsampled
-from gsff_plugin.baselines.projection_average import select_projection_average
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features import get_extractor
 from gsff_plugin.gsff_map import GSFFMap
-from gsff_plugin.pipelines.baselines import build_baseline
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import LocalizerConfig, localize_image
 from gsff_plugin.pipelines.sfm_map import SfMConfig, build_sfm_map
@@ -182,17 +179,12 @@ def row_config(row: str, features: str, **overrides) -> BuildConfig:
 def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features: str, work: Path,
               device: str, map_name: str = "") -> tuple[GSFFMap, float]:
     """The map of one row on one scene folder and its mapping seconds (inputs to finished map, not writing).
-    SplitGS-Loc / PlugGS-Loc maps are also written to ``work/maps/<scene>/<map_name or row>``."""
+    The Gaussian rows' maps are also written to ``work/maps/<scene>/<map_name or row>``."""
     start = time.perf_counter()
-    if row in ("split", "plug"):
+    if row in ("split", "plug", "proj-avg", "nn-upsampling"):
         gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians,
                              work / "maps" / scene.name / (map_name or row), device=device, overwrite=True,
-                             config=config)
-        return gsff_map, float(gsff_map.stats["total_seconds"])
-    if row in ("proj-avg", "nn-upsampling"):
-        selector = select_projection_average if row == "proj-avg" else select_nn_upsampled
-        gsff_map = build_baseline(row, selector, scene.colmap_dir, scene.images_dir, scene.gaussians, config,
-                                  device=device)
+                             config=config, selector=None if row in ("split", "plug") else row)
         return gsff_map, float(gsff_map.stats["total_seconds"])
     views = load_views(scene.colmap_dir, scene.images_dir, max_size=BuildConfig().max_size)
     gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), get_extractor(features, device),

@@ -1,6 +1,6 @@
 """Baselines the benchmark scores beside SplitGS-Loc / PlugGS-Loc, each a selection of map Gaussians for the same
 registration and localizer: the paper's Table 3b ablations (Projection+Average, NN upsampling); their maps are built by
-``gsff_plugin.pipelines.baselines``, the classic SfM map by ``gsff_plugin.pipelines.sfm_map``.
+``gsff_plugin.pipelines.build.build_map(selector=name)``, the classic SfM map by ``gsff_plugin.pipelines.sfm_map``.
 
 - ``projection_average``: Gaussian centres projected into the training views, uniform mean of the features.
 - ``nn_upsampling``: nearest-neighbour midpoints instead of the mixture-of-Gaussians split.

@@ -36,7 +36,7 @@ def run(args) -> int:
     from ..pipelines.build import build_map
 
     build_map(
-        args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
+        args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
         anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
     )

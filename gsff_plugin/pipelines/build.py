@@ -20,9 +20,10 @@ import torch
 from .. import __version__, logger
 from ..adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
 from ..adapters.map_io import write_map
+from ..baselines import SELECTORS
 from ..config import BuildConfig
 from ..devices import resolve_device
-from ..errors import InputFileError, OutputExistsError
+from ..errors import InputFileError, InvalidConfigError, OutputExistsError
 from ..features import Extractor, get_extractor
 from ..gsff_map import GSFFMap, Observations
 from ..registration import LoadImageFn, register_descriptors
@@ -81,26 +82,39 @@ def build_map(
     images_dir: str | Path,
     gaussians_path: str | Path,
     out_dir: str | Path,
-    method: str = "split",
+    preset: str | None = None,
     device: str = "auto",
     overwrite: bool = False,
     config: BuildConfig | None = None,
+    selector: str | None = None,
     **config_overrides,
 ) -> GSFFMap:
     """Build a map and write it to ``out_dir``; returns the in-memory map.
 
-    ``config`` (or the preset named by ``method`` with ``config_overrides`` such as ``tau``, ``beta``,
-    ``anchors``, ``seed``, ``extractor``, ``max_size``) sets the method; ``device`` is auto | cpu | cuda.
+    The settings come one way: a whole ``config``, or the preset named ``preset`` (``config.PRESETS``; "split"
+    by default) with ``config_overrides`` such as ``tau``, ``beta``, ``anchors``, ``seed``, ``extractor``,
+    ``max_size`` (None values are ignored); giving ``config`` and a preset or overrides is an error.
+    ``config.method`` (split | plug) is SplitGS-Loc or PlugGS-Loc. ``selector``: None (that method's sampling)
+    or a baseline of ``baselines.SELECTORS`` (proj-avg, nn-upsampling), which chooses the map Gaussians instead;
+    the map's config records it as its method. ``device`` is auto | cpu | cuda.
     Every input is checked before any heavy work: the images must exist and be readable, the output folder
     must not exist (unless ``overwrite``), the Gaussians must be valid and in the COLMAP frame.
     """
     start = time.perf_counter()
-    config = config or BuildConfig.preset(method, **{k: v for k, v in config_overrides.items() if v is not None})
+    overrides = {k: v for k, v in config_overrides.items() if v is not None}
+    if config is not None and (preset is not None or overrides):
+        raise InvalidConfigError(f"build_map got a config and also preset={preset!r} / overrides {sorted(overrides)}:"
+                                 " give one of them (replace fields of a config with dataclasses.replace)")
+    config = config or BuildConfig.preset(preset or "split", **overrides)
+    if selector is not None and selector not in SELECTORS:
+        raise InvalidConfigError(f"selector = {selector!r} is unknown; use one of {', '.join(SELECTORS)} or None")
+    select = SELECTORS[selector] if selector else select_map_gaussians
     device = resolve_device(device)
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise OutputExistsError(f"{out_dir} already exists: choose another --out or pass --overwrite")
-    logger.info("building a %s map with %s", "SplitGS-Loc" if config.method == "split" else "PlugGS-Loc", config)
+    label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
+    logger.info("building a %s map with %s", label, config)
 
     reconstruction = read_reconstruction(colmap_dir)
     views = load_views(colmap_dir, images_dir, max_size=config.max_size)
@@ -111,10 +125,11 @@ def build_map(
     extractor = get_extractor(config.extractor, device)
     input_seconds = time.perf_counter() - start
 
-    selection = select_map_gaussians(gaussians, views, config)
+    selection = select(gaussians, views, config)
+    recorded = {**config.to_dict(), "device": device, **({"method": selector} if selector else {})}
     gsff_map = map_from_selection(
-        selection, views, extractor, lambda view: load_image(view).to(device),
-        {**config.to_dict(), "device": device}, config.max_size, sample_at=config.sample_at,
+        selection, views, extractor, lambda view: load_image(view).to(device), recorded, config.max_size,
+        sample_at=config.sample_at,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start

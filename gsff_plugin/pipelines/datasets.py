@@ -190,7 +190,7 @@ def run_build(colmap_dir, images_dir, gaussians_path, out_dir, method="split", d
               **config_overrides):
     """``build.build_map``: builds and writes the map, returns the GSFFMap (the tests replace it)."""
 
-    return build_map(colmap_dir, images_dir, gaussians_path, out_dir, method=method, device=device,
+    return build_map(colmap_dir, images_dir, gaussians_path, out_dir, preset=method, device=device,
                      overwrite=overwrite, **config_overrides)
 
 

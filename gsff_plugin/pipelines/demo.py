@@ -47,7 +47,7 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
                 "sampling, one descriptor per Gaussian -> %s", "SplitGS-Loc" if method == "split" else "PlugGS-Loc",
                 map_dir)
     gsff_map = build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", map_dir,
-                         method=method, device=device, overwrite=overwrite)
+                         preset=method, device=device, overwrite=overwrite)
     seconds["build"] = time.perf_counter() - clock
 
     clock = time.perf_counter()

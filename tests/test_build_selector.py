@@ -1,0 +1,52 @@
+"""build_map's one way in (a config, or a preset with overrides) and its baseline selectors (same checks, same
+hashes, same map folder as SplitGS-Loc / PlugGS-Loc maps)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from gsff_plugin.adapters import load_gaussians, load_views
+from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.synthetic_io import write_scene
+
+from gsff_plugin.baselines import SELECTORS
+from gsff_plugin.config import BuildConfig
+from gsff_plugin.errors import InvalidConfigError
+from gsff_plugin.pipelines.build import build_map
+from gsff_plugin.synthetic import make_scene
+
+CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96)
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    return write_scene(make_scene("tiny", seed=3), tmp_path_factory.mktemp("tiny") / "scene")
+
+
+def inputs(scene_dir):
+    return scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply"
+
+
+@pytest.mark.parametrize("selector", sorted(SELECTORS))
+def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp_path, selector):
+    colmap, images, gaussians = inputs(scene_dir)
+    gsff_map = build_map(colmap, images, gaussians, tmp_path / "map", device="cpu", config=CONFIG, selector=selector)
+    expected = SELECTORS[selector](load_gaussians(gaussians), load_views(colmap, images, max_size=96), CONFIG)
+    np.testing.assert_array_equal(gsff_map.xyz, expected.gaussians.means.double().numpy())
+    record = json.loads((tmp_path / "map" / "build.json").read_text())
+    assert record["config"]["method"] == selector and record["config"]["anchors"] == 300
+    assert set(record["stats"]["inputs"]["sha256"]) == {"gaussians.ply", *(p.name for p in colmap.iterdir())}
+    np.testing.assert_array_equal(read_map(tmp_path / "map").xyz, gsff_map.xyz)
+
+
+@pytest.mark.parametrize("call", [
+    dict(config=CONFIG, tau=0.2),            # a config and an override
+    dict(config=CONFIG, preset="split"),     # a config and a preset
+    dict(selector="nearest"),                # no such baseline
+])
+def test_settings_come_one_way_and_are_checked_before_any_work(scene_dir, tmp_path, call):
+    with pytest.raises(InvalidConfigError):
+        build_map(*inputs(scene_dir), tmp_path / "map", device="cpu", **call)
+    assert not (tmp_path / "map").exists()
