@@ -18,9 +18,8 @@ import torch
 
 from gsff_plugin import logger
 from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.sampling import knn_distances
 from gsff_plugin.views import View
-
-from .points_init import knn_distances
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Initial Gaussians from a point cloud (COLMAP points3D), as 3DGS training starts, and a chunked kNN."""
+"""Initial Gaussians from a point cloud (COLMAP points3D), as 3DGS training starts."""
 
 from __future__ import annotations
 
@@ -9,28 +9,7 @@ import torch
 
 from gsff_plugin.errors import InputFileError
 from gsff_plugin.gaussians import SH_C0, Gaussians
-
-MAX_CHUNK_ELEMENTS = 1 << 24
-"""Largest distance block (queries x references) held at once: 64 MiB in float32."""
-
-
-def knn_distances(
-    queries: torch.Tensor, refs: torch.Tensor, k: int, exclude_self: bool = False
-) -> torch.Tensor:
-    """(Q,k) ascending Euclidean distances from each query (Q,3) to its ``k`` nearest references (N,3).
-
-    ``exclude_self``: the queries are the references (same rows) and a row's own index is skipped.
-    Computed exactly (no matmul expansion) in blocks of at most ``MAX_CHUNK_ELEMENTS`` distances.
-    """
-    chunk = max(1, MAX_CHUNK_ELEMENTS // max(1, len(refs)))
-    out = []
-    for start in range(0, len(queries), chunk):
-        block = torch.cdist(queries[start : start + chunk], refs, compute_mode="donot_use_mm_for_euclid_dist")
-        if exclude_self:
-            rows = torch.arange(len(block), device=block.device)
-            block[rows, rows + start] = math.inf
-        out.append(block.topk(k, dim=1, largest=False).values)
-    return torch.cat(out) if out else queries.new_zeros((0, k))
+from gsff_plugin.sampling import knn_distances
 
 
 def gaussians_from_points3d(
@@ -51,7 +30,7 @@ def gaussians_from_points3d(
         )
     if not 0.0 < opacity < 1.0:
         raise ValueError(f"opacity must be in (0, 1), got {opacity}")
-    distances = knn_distances(xyz, xyz, min(k, len(xyz) - 1), exclude_self=True).mean(dim=1)
+    distances = knn_distances(xyz, xyz, min(k, len(xyz) - 1) + 1)[:, 1:].mean(dim=1)  # the point itself dropped
     floor = max(1e-7 * float((xyz.amax(0) - xyz.amin(0)).norm()), 1e-30)
     n = len(xyz)
     return Gaussians(

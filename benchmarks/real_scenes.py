@@ -37,10 +37,11 @@ from gsff_plugin.adapters.atomic import atomic_folder
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.hloc_io import read_query_list, read_results, write_query_list, write_results
 from gsff_plugin.adapters.ply import write_ply
-from gsff_plugin.adapters.points_init import gaussians_from_points3d, knn_distances
+from gsff_plugin.adapters.points_init import gaussians_from_points3d
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError, NameMismatchError
+from gsff_plugin.sampling import knn_distances
 
 QUERY_EVERY = 8
 """Every 8th photo by sorted name is held out (Inria 3DGS's ``llffhold``: indices 0, 8, 16, ...)."""
@@ -187,7 +188,7 @@ def drop_isolated_points(
         if len(rows) <= neighbours:
             break
         points = torch.from_numpy(np.asarray(xyz, dtype=np.float64)[rows])
-        distances = knn_distances(points, points, neighbours, exclude_self=True).mean(dim=1).numpy()
+        distances = knn_distances(points, points, neighbours + 1)[:, 1:].mean(dim=1).numpy()
         keep[rows[distances > ratio * np.median(distances)]] = False
     return keep
 

@@ -1,7 +1,9 @@
 """Time the anchor sampling (exact kNN groups + first-free-best greedy) on surface-like random centres.
 
-Usage: python benchmarks/sampling.py [--num 1000000] [--anchors 32768] [--k 32] [--device cpu]
-The centres lie on a noisy 20 m sphere (a 3DGS scene's surfaces); scores are uniform random.
+Usage: python benchmarks/sampling.py [--num 1000000] [--anchors 32768] [--k 32] [--device cpu] [--brute]
+The centres lie on a noisy 20 m sphere (a 3DGS scene's surfaces); scores are uniform random. ``--brute`` also
+times the brute-force kNN (``torch.cdist`` + ``topk`` over every centre, in 64 MiB blocks) that the project's one
+kNN (``sampling.knn_indices``, Morton-pruned, exact) replaces, and checks that both find the same distances.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ def main() -> None:
     parser.add_argument("--anchors", type=int, default=32768)
     parser.add_argument("--k", type=int, default=32)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--brute", action="store_true", help="also time the brute-force kNN")
     args = parser.parse_args()
     generator = torch.Generator().manual_seed(0)
     centers = surface_points(args.num, generator).to(args.device)
@@ -47,6 +50,19 @@ def main() -> None:
         f"{torch.get_num_threads()} threads: kNN {knn_seconds:.2f} s, greedy {greedy_seconds:.2f} s, "
         f"kept {int((chosen >= 0).sum()):,}"
     )
+    if args.brute:
+        brute, brute_seconds = timed(lambda: brute_force_knn(centers[anchors], centers, args.k))
+        found = (centers[groups] - centers[anchors][:, None]).norm(dim=-1).sort(dim=1).values
+        expected = (centers[brute] - centers[anchors][:, None]).norm(dim=-1).sort(dim=1).values
+        print(f"brute-force kNN {brute_seconds:.2f} s ({brute_seconds / knn_seconds:.1f}x the pruned search); "
+              f"largest distance difference {float((found - expected).abs().max()):.1e}")
+
+
+def brute_force_knn(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    """(Q,k) indices of the k nearest points by exact distances to every point, in blocks of 2^24 distances."""
+    chunk = max(1, (1 << 24) // len(points))
+    return torch.cat([torch.cdist(queries[start : start + chunk], points, compute_mode="donot_use_mm_for_euclid_dist")
+                      .topk(k, dim=1, largest=False).indices for start in range(0, len(queries), chunk)])
 
 
 if __name__ == "__main__":

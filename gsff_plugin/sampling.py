@@ -84,6 +84,13 @@ def knn_indices(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Te
     return result
 
 
+def knn_distances(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    """(Q,k) ascending Euclidean distances from each of ``queries (Q,3)`` to its ``k`` nearest ``points (N,3)``
+    (``knn_indices``). Queries that are points of the set find themselves first, at distance 0."""
+    neighbours = knn_indices(queries, points, k)
+    return (points[neighbours] - queries[:, None]).norm(dim=-1).sort(dim=1).values
+
+
 def sample_salient(
     centers: torch.Tensor, scores: torch.Tensor, num_anchors: int, k: int = 32, seed: int = 0
 ) -> torch.Tensor:

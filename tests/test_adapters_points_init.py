@@ -1,12 +1,11 @@
-"""Initial Gaussians from points3D, against a hand case, and the chunked kNN against brute force."""
+"""Initial Gaussians from points3D, against a hand case and a brute-force kNN."""
 
 import math
 
 import numpy as np
 import pytest
 import torch
-from gsff_plugin.adapters import gaussians_from_points3d, points_init
-from gsff_plugin.adapters.points_init import knn_distances
+from gsff_plugin.adapters import gaussians_from_points3d
 
 from gsff_plugin.errors import InputFileError
 
@@ -44,14 +43,14 @@ def test_duplicates_and_tiny_inputs():
         gaussians_from_points3d(xyz[:1], np.zeros((1, 3), np.uint8))
 
 
-def test_chunked_knn_matches_brute_force(monkeypatch):
-    monkeypatch.setattr(points_init, "MAX_CHUNK_ELEMENTS", 500)  # many small blocks
+def test_scales_against_brute_force():
+    # random points with exact duplicates: the mean distance to the 3 nearest other points, by numpy
     rng = np.random.default_rng(0)
-    refs, queries = rng.normal(size=(300, 3)), rng.normal(size=(70, 3))
-    brute = np.sort(np.linalg.norm(queries[:, None] - refs[None], axis=2), axis=1)[:, :4]
-    got = knn_distances(torch.from_numpy(queries), torch.from_numpy(refs), 4)
-    assert np.allclose(got.numpy(), brute, rtol=1e-12)
-    self_brute = np.linalg.norm(refs[:, None] - refs[None], axis=2)
-    np.fill_diagonal(self_brute, np.inf)
-    got_self = knn_distances(torch.from_numpy(refs), torch.from_numpy(refs), 3, exclude_self=True)
-    assert np.allclose(got_self.numpy(), np.sort(self_brute, axis=1)[:, :3], rtol=1e-12)
+    xyz = rng.normal(size=(300, 3))
+    xyz[:20] = xyz[20:40]
+    gaussians = gaussians_from_points3d(xyz, np.zeros((300, 3), np.uint8), k=3)
+    distances = np.linalg.norm(xyz[:, None] - xyz[None], axis=2)
+    np.fill_diagonal(distances, np.inf)
+    expected = np.sort(distances, axis=1)[:, :3].mean(axis=1)
+    floor = 1e-7 * np.linalg.norm(xyz.max(0) - xyz.min(0))
+    np.testing.assert_allclose(gaussians.scales[:, 0].double().numpy(), np.maximum(expected, floor), rtol=1e-6)
