@@ -21,6 +21,8 @@ from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.sampling import knn_distances
 from gsff_plugin.views import View
 
+from .colmap import pose_matrix
+
 
 @dataclass(frozen=True)
 class AlignmentReport:
@@ -53,9 +55,8 @@ def _cameras(source: pycolmap.Reconstruction | list[View]) -> list[tuple[np.ndar
         for image in source.images.values():
             if image.has_pose:
                 camera = source.cameras[image.camera_id]
-                pose = np.eye(4)
-                pose[:3] = image.cam_from_world().matrix()
-                cameras.append((np.asarray(camera.calibration_matrix()), pose, camera.width, camera.height))
+                cameras.append((np.asarray(camera.calibration_matrix()), pose_matrix(image.cam_from_world()),
+                                camera.width, camera.height))
         return cameras
     return [(np.asarray(v.K), np.asarray(v.cam_from_world), v.width, v.height) for v in source]
 

@@ -32,6 +32,13 @@ _DISTORTION_PARAMS = {
 SUPPORTED_CAMERA_MODELS = tuple(_DISTORTION_PARAMS)
 
 
+def pose_matrix(rigid: pycolmap.Rigid3d) -> np.ndarray:
+    """The (4,4) float64 matrix of a pycolmap ``Rigid3d`` (an image's ``cam_from_world()``: world-to-camera)."""
+    matrix = np.eye(4)
+    matrix[:3] = rigid.matrix()
+    return matrix
+
+
 def pinhole_and_distortion(camera: pycolmap.Camera) -> tuple[np.ndarray, tuple[float, ...]]:
     """``(K (3,3) float64, (k1, k2, p1, p2) or ())`` of a camera at its own resolution."""
     if camera.model_name not in _DISTORTION_PARAMS:
@@ -100,8 +107,7 @@ def views_from_reconstruction(
         K, distortion = intrinsics[image.camera_id]
         source_size = (int(camera.width), int(camera.height))
         size = working_size(*source_size, max_size)
-        cam_from_world = np.eye(4)
-        cam_from_world[:3] = image.cam_from_world().matrix()
+        cam_from_world = pose_matrix(image.cam_from_world())
         views.append(
             View(
                 name=name,

@@ -30,6 +30,7 @@ from ..errors import MapFormatError, OutputExistsError
 from ..gsff_map import GSFFMap, Observations
 from ..views import View
 from .atomic import atomic_folder
+from .colmap import pose_matrix
 
 FORMAT_VERSION = 1
 SPARSE_DIR = "sparse"
@@ -209,8 +210,7 @@ def _read_views(rec: pycolmap.Reconstruction, record: dict) -> list[View]:
     for image_id in sorted(rec.images):
         image = rec.image(image_id)
         camera = rec.camera(image.camera_id)
-        cam_from_world = np.eye(4)
-        cam_from_world[:3] = image.cam_from_world().matrix()
+        cam_from_world = pose_matrix(image.cam_from_world())
         info = extra.get(image.name, {})
         source_size = info.get("source_size")
         views.append(

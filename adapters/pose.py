@@ -13,6 +13,8 @@ import pycolmap
 
 from gsff_plugin import logger
 
+from .colmap import pose_matrix
+
 MIN_POINTS = 4
 """Fewest correspondences worth a RANSAC (P3P takes 3, plus one to check)."""
 
@@ -76,8 +78,7 @@ def estimate_pose(
     if result is None:
         logger.debug("absolute pose: pycolmap found no pose from %d correspondences", len(points2d))
         return None
-    cam_from_world = np.eye(4)
-    cam_from_world[:3] = result["cam_from_world"].matrix()
+    cam_from_world = pose_matrix(result["cam_from_world"])
     inlier_mask = np.asarray(result["inlier_mask"], dtype=bool).reshape(-1)
     return PoseEstimate(
         cam_from_world=cam_from_world, num_inliers=int(result["num_inliers"]), inlier_mask=inlier_mask

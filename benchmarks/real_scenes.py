@@ -34,7 +34,7 @@ import numpy as np
 import pycolmap
 import torch
 from gsff_plugin.adapters.atomic import atomic_folder
-from gsff_plugin.adapters.colmap import read_reconstruction
+from gsff_plugin.adapters.colmap import pose_matrix, read_reconstruction
 from gsff_plugin.adapters.hloc_io import read_query_list, read_results, write_query_list, write_results
 from gsff_plugin.adapters.ply import write_ply
 from gsff_plugin.adapters.points_init import gaussians_from_points3d
@@ -240,9 +240,7 @@ def prepare_lund_door(
         raise NameMismatchError(f"lund_door: no image {query!r} in the ground truth; names: {names}")
     poses = {}
     for name, image in images.items():
-        pose = np.eye(4)
-        pose[:3] = image.cam_from_world().matrix()
-        poses[name] = pose
+        poses[name] = pose_matrix(image.cam_from_world())
     train_ids = {images[n].image_id for n in names if n != query}
     points = [
         p for p in reconstruction.points3D.values() if sum(e.image_id in train_ids for e in p.track.elements) >= 2
@@ -319,9 +317,7 @@ def prepare_snowmiku_colmap(
     reconstruction = read_reconstruction(_require(data_dir / "sparse", "the sparse model"))
     poses = {}
     for image in reconstruction.images.values():
-        pose = np.eye(4)
-        pose[:3] = image.cam_from_world().matrix()
-        poses[image.name] = pose
+        poses[image.name] = pose_matrix(image.cam_from_world())
     train, queries = held_out(poses)
     train = train[::map_every]
     camera = reconstruction.cameras[next(iter(reconstruction.images.values())).camera_id]

@@ -28,6 +28,7 @@ import numpy as np
 import pycolmap
 import torch
 from gsff_plugin.adapters import hloc_io
+from gsff_plugin.adapters.colmap import pose_matrix
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError
@@ -185,9 +186,7 @@ def read_colmap(path: str | Path) -> dict[str, np.ndarray]:
     poses = {}
     for image in reconstruction.images.values():
         if image.has_pose:
-            pose = np.eye(4)
-            pose[:3, :4] = image.cam_from_world().matrix()
-            poses[image.name] = pose
+            poses[image.name] = pose_matrix(image.cam_from_world())
     if not poses:
         raise InputFileError(f"{path}: the COLMAP model has no registered images")
     return poses
