@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import PIL.Image
 import torch
 
 from gsff_plugin.errors import InputFileError
@@ -27,6 +28,19 @@ def read_rgb(path: str | Path) -> np.ndarray:
     if image is None:
         raise InputFileError(f"{path}: cannot read the image (missing, unreadable or not an image file)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image file as stored (EXIF orientation ignored), from its header (Pillow) without
+    decoding it; files Pillow cannot identify are decoded (``read_rgb``)."""
+    try:
+        with PIL.Image.open(path) as image:
+            return image.size
+    except PIL.UnidentifiedImageError:
+        height, width = read_rgb(path).shape[:2]
+        return width, height
+    except OSError as error:
+        raise InputFileError(f"{path}: cannot read the image ({error})") from error
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:

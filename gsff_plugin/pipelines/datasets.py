@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import struct
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -28,7 +27,7 @@ import pycolmap
 from gsff_plugin import logger
 from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 from gsff_plugin.adapters.colmap import read_reconstruction
-from gsff_plugin.adapters.images import read_rgb
+from gsff_plugin.adapters.images import image_size
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
 from gsff_plugin.eval import metrics, report
@@ -41,7 +40,6 @@ MAP_DIR = "map"
 RESULTS_FILE = "results.txt"
 REPORT_STEM = "benchmark"
 METHOD_LABELS = {"split": "SplitGS-Loc", "plug": "PlugGS-Loc"}
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @dataclasses.dataclass
@@ -58,21 +56,6 @@ class PreparedScene:
     gt: dict[str, np.ndarray]
     num_train: int
     sources: dict[str, str] = dataclasses.field(default_factory=dict)
-
-
-def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image file: from the PNG header, else by decoding it (EXIF orientation ignored)."""
-    path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            head = handle.read(24)
-    except OSError as error:
-        raise InputFileError(f"{path}: cannot read the image ({error})") from error
-    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
-        return struct.unpack(">II", head[16:24])
-
-    height, width = read_rgb(path).shape[:2]
-    return width, height
 
 
 def scaled_camera(camera: pycolmap.Camera, width: int, height: int, where: str = "") -> pycolmap.Camera:

@@ -24,6 +24,7 @@ from pathlib import Path
 from gsff_plugin import logger
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.hloc_io import write_query_list
+from gsff_plugin.adapters.images import image_size
 from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.eval import readers
 
@@ -31,7 +32,6 @@ from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
-    image_size,
     read_name_list,
     require_images,
     run_scenes,

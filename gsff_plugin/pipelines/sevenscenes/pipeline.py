@@ -30,6 +30,7 @@ import pycolmap
 
 from gsff_plugin import logger
 from gsff_plugin.adapters.hloc_io import write_query_list
+from gsff_plugin.adapters.images import image_size
 from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.eval import readers
 
@@ -37,7 +38,6 @@ from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
-    image_size,
     require_images,
     run_scenes,
     scaled_camera,
