@@ -22,6 +22,17 @@ PLUG_ANCHORS = 16384
 """STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
 
 
+def check_integers(config: Any, low: dict[str, int | None]) -> None:
+    """Raise InvalidConfigError unless each named field of ``config`` is an int (not a bool, not 2.5) and, where
+    ``low[name]`` is not None, at least that. The one integer check of every settings dataclass."""
+    for name, minimum in low.items():
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be an integer")
+        if minimum is not None and value < minimum:
+            raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be an integer >= {minimum}")
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """Settings of one map build.
@@ -57,12 +68,7 @@ class BuildConfig:
         if not 0.0 < self.tau <= 1.0:
             raise InvalidConfigError(f"tau = {self.tau} is outside (0, 1]; the paper uses 0.1")
         check_beta(self.beta)
-        for name in ("anchors", "k", "max_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InvalidConfigError(f"{name} = {value!r} must be a positive integer")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise InvalidConfigError(f"seed = {self.seed!r} must be an integer")
+        check_integers(self, {"anchors": 1, "k": 1, "max_size": 1, "seed": None})
         if self.sample_at not in ("auto", *SAMPLE_AT):
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"

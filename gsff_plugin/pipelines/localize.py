@@ -27,6 +27,7 @@ from ..adapters.hloc_io import read_query_list, write_results
 from ..adapters.images import read_image
 from ..adapters.map_io import read_map
 from ..adapters.pose import estimate_pose
+from ..config import check_integers
 from ..devices import resolve_device
 from ..errors import GSFFError, InvalidConfigError, MapFormatError
 from ..features import get_extractor
@@ -69,10 +70,8 @@ class LocalizerConfig:
     refine_max_error: float = 2.0
 
     def __post_init__(self) -> None:
-        for name, low in (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise InvalidConfigError(f"{name} = {value!r} must be an integer >= {low}")
+        check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
+                              "refine_radius": 1, "seed": None})
         if self.max_trials < self.min_trials:
             raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
         for name in ("ransac_max_error", "refine_max_error"):

@@ -20,6 +20,7 @@ import torch
 
 from .. import logger
 from ..adapters.triangulation import Tracks, triangulate_known_poses
+from ..config import check_integers
 from ..errors import InvalidConfigError
 from ..features import Extractor, Keypoints
 from ..gsff_map import GSFFMap, Observations
@@ -48,9 +49,7 @@ class SfMConfig:
     ignore_two_view_tracks: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("num_keypoints", "pairs_per_view"):
-            if int(getattr(self, name)) < 1:
-                raise InvalidConfigError(f"SfMConfig.{name} = {getattr(self, name)} must be >= 1")
+        check_integers(self, {"num_keypoints": 1, "pairs_per_view": 1})
         if not 0.0 < self.max_pair_angle_deg <= 180.0:
             raise InvalidConfigError(f"SfMConfig.max_pair_angle_deg = {self.max_pair_angle_deg} must be in (0, 180]")
         for name in ("max_epipolar_error", "max_reprojection_error"):
