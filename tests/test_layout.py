@@ -26,7 +26,7 @@ FORBIDDEN = {
     "adapters": ("gsff_plugin.pipelines", "gsff_plugin.cli", "gsff_plugin.eval"),
     "eval": ("gsff_plugin.pipelines", "gsff_plugin.cli"),
     "pipelines": ("gsff_plugin.cli",),
-    "api": (),
+    "package": (),
     "cli": (),
 }
 DEFERRED = {
@@ -61,7 +61,7 @@ def layer(name: str) -> str:
                          ("gsff_plugin.__main__", "cli")):
         if name == prefix or name.startswith(prefix + "."):
             return kind
-    return "api" if name == "gsff_plugin" else "core"
+    return "package" if name == "gsff_plugin" else "core"
 
 
 def imports(name: str, path: Path) -> list[tuple[int, str, bool]]:
@@ -98,7 +98,7 @@ def violations() -> list[str]:
             where = f"{path.relative_to(ROOT)}:{line}: {kind} module {name}"
             if any(module == f or module.startswith(f + ".") for f in FORBIDDEN[kind]):
                 wrong.append(f"{where} imports {module}")
-            elif kind not in ("api", "cli") and module == "gsff_plugin" and taken not in PACKAGE_NAMES:
+            elif kind not in ("package", "cli") and module == "gsff_plugin" and taken not in PACKAGE_NAMES:
                 wrong.append(f"{where} takes {taken} from gsff_plugin (only {sorted(PACKAGE_NAMES)})")
     return wrong
 
@@ -107,7 +107,7 @@ def deferred_imports() -> list[str]:
     """One line per import inside a function that ``DEFERRED`` does not name."""
     found = []
     for name, path in MODULES.items():
-        if layer(name) in ("api", "cli"):
+        if layer(name) in ("package", "cli"):
             continue
         for line, target, top in imports(name, path):
             module = target.partition(":")[0]
@@ -118,7 +118,7 @@ def deferred_imports() -> list[str]:
 
 def test_every_module_is_found_and_has_a_layer():
     layers = {layer(name) for name in MODULES}
-    assert layers == {"api", "core", "adapters", "eval", "pipelines", "cli"}
+    assert layers == {"package", "core", "adapters", "eval", "pipelines", "cli"}
     assert layer("gsff_plugin.pipelines.build") == "pipelines" and layer("gsff_plugin.sampling") == "core"
     assert "gsff_plugin.adapters.map_io" in MODULES and "gsff_plugin.eval.metrics" in MODULES
 
@@ -151,8 +151,30 @@ def test_importing_the_package_leaves_the_host_alone():
     assert out.stdout.split() == ["False", "False", "True", "True"]
 
 
-if __name__ == "__main__":
+def layer_imports() -> dict[str, tuple[int, set[str]]]:
+    """Per layer: its number of modules and the other layers its modules import (outside libraries named)."""
+    summary = {}
     for name, path in MODULES.items():
-        project = sorted({t.partition(":")[0] for _, t, _ in imports(name, path)
-                          if t.startswith("gsff_plugin") and t.partition(":")[0] != "gsff_plugin"})
-        print(f"{layer(name):<10} {name:<42} {' '.join(m.removeprefix('gsff_plugin.') for m in project)}")
+        count, targets = summary.get(layer(name), (0, set()))
+        for _, target, _ in imports(name, path):
+            module = target.partition(":")[0]
+            if module == "gsff_plugin" or module.startswith("gsff_plugin."):
+                targets.add(layer(module if module in MODULES else module.rpartition(".")[0]))
+            elif module.split(".")[0] in FORMAT_LIBRARIES:
+                targets.add(module.split(".")[0])
+        summary[layer(name)] = (count + 1, targets)
+    return summary
+
+
+if __name__ == "__main__":
+    # python tests/test_layout.py: each layer and what it imports; --modules: every module and its project imports
+    if "--modules" in sys.argv:
+        for name, path in MODULES.items():
+            project = sorted({t.partition(":")[0] for _, t, _ in imports(name, path)
+                              if t.startswith("gsff_plugin.")})
+            print(f"{layer(name):<10} {name:<42} {' '.join(m.removeprefix('gsff_plugin.') for m in project)}")
+    else:
+        summary = layer_imports()
+        for kind in ("package", "core", "adapters", "eval", "pipelines", "cli"):
+            count, targets = summary[kind]
+            print(f"{kind:<10} {count:>3} modules, imports: {', '.join(sorted(targets - {kind})) or '-'}")
