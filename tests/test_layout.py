@@ -3,7 +3,7 @@
 Layers: the core (method modules of ``gsff_plugin``: tensors only), the adapters (``gsff_plugin.adapters``, every
 format) and eval (``gsff_plugin.eval``: readers, metrics, reports, plots) import the core; the pipelines
 (``gsff_plugin.pipelines``) import all three; the CLI sits on top. ``python tests/test_layout.py`` prints each
-module's layer and the project modules it imports.
+layer and what it imports (``--modules``: every module and the project modules it imports).
 """
 
 from __future__ import annotations
