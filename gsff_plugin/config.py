@@ -9,11 +9,12 @@ Presets (``BuildConfig.preset(name, **overrides)``):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from .errors import InvalidConfigError
-from .features import DEFAULT_EXTRACTOR
+from .features import DEFAULT_EXTRACTOR, available_extractors
+from .raster.weights import BACKENDS
 from .registration import SAMPLE_AT
 from .splitting import check_beta
 
@@ -35,32 +36,30 @@ def check_integers(config: Any, low: dict[str, int | None]) -> None:
 
 @dataclass(frozen=True)
 class BuildConfig:
-    """Settings of one map build.
-
-    - ``method``: "split" (SplitGS-Loc) or "plug" (PlugGS-Loc).
-    - ``tau``: composition-weight threshold in (0, 1].
-    - ``beta``: side offset of the split children in units of the major-axis scale, in (0, sqrt 3).
-    - ``anchors``: number of random anchors of the sampling (drawn among parents for "split").
-    - ``k``: Gaussians per anchor group; ``seed``: seed of the anchor draw.
-    - ``max_size``: longest image edge of the working resolution in pixels.
-    - ``extractor``: feature extractor name (``gsff_plugin.features``).
-    - ``backend``: rasterizer backend name (``gsff_plugin.raster``; "auto" picks by device).
-    - ``sample_at``: where registration samples each view's feature: "centre" (the projection of the
-      Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
-      (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
-      whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
+    """Settings of one map build. Each field's ``metadata["help"]`` says what it sets (and is the help of its
+    ``gsff build`` flag, ``cli.options``). ``sample_at``: "centre" is the projection of the Gaussian's centre,
+    the map point, which the localizer's dense refinement compares against; see ``registration`` and
+    docs/RESULTS.md for the comparison with the paper's argmax pixel.
     """
 
-    method: str = "split"
-    tau: float = 0.1
-    beta: float = 1.4
-    anchors: int = 2 * PLUG_ANCHORS
-    k: int = 32
-    seed: int = 0
-    max_size: int = 640
-    extractor: str = DEFAULT_EXTRACTOR
-    backend: str = "auto"
-    sample_at: str = "auto"
+    method: str = field(default="split", metadata={"help": "split (SplitGS-Loc) or plug (PlugGS-Loc)",
+                                                   "choices": METHODS})
+    tau: float = field(default=0.1, metadata={"help": "composition-weight threshold in (0, 1]"})
+    beta: float = field(default=1.4, metadata={
+        "help": "side offset of the split children in major-axis scales, in (0, sqrt 3)"})
+    anchors: int = field(default=2 * PLUG_ANCHORS, metadata={
+        "help": f"random anchors of the sampling, drawn among parents for split (plug presets: {PLUG_ANCHORS})"})
+    k: int = field(default=32, metadata={"help": "Gaussians per anchor group"})
+    seed: int = field(default=0, metadata={"help": "seed of the anchor draw"})
+    max_size: int = field(default=640, metadata={"help": "longest image edge of the working resolution, px"})
+    extractor: str = field(default=DEFAULT_EXTRACTOR, metadata={
+        "help": "feature extractor (gsff_plugin.features)", "flag": "--features", "choices": available_extractors})
+    backend: str = field(default="auto", metadata={
+        "help": "rasterizer backend (auto picks by device)", "choices": BACKENDS})
+    sample_at: str = field(default="auto", metadata={
+        "help": "where each view's feature is sampled: the projected Gaussian centre, the paper's argmax pixel, "
+                "or auto (centre with extractors whose maps get refined, such as DISK, else argmax)",
+        "choices": ("auto", *SAMPLE_AT)})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -1,8 +1,9 @@
 """The ``gsff`` command line. Each subcommand lives in its own module of this package.
 
 A subcommand module defines ``register(subparsers)``, which adds its parser and sets ``func`` (a callable
-taking the parsed arguments and returning an exit code). Heavy imports happen inside ``func`` so that
-``gsff --help`` stays fast.
+taking the parsed arguments and returning an exit code) and optionally ``add_settings`` (a callable adding the
+flags generated from its settings dataclass, ``cli.options``). Heavy imports happen inside those two, and
+``add_settings`` runs only for the subcommand being run, so that ``gsff --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -27,7 +28,8 @@ SUBCOMMAND_MODULES = [
 """Module names (in this package) of the subcommands, in the order ``gsff --help`` lists them."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``gsff`` parser, with the generated settings flags of the subcommand ``command`` (if any)."""
     parser = argparse.ArgumentParser(
         prog="gsff",
         description="SplitGS-Loc / PlugGS-Loc: localization maps from trained 3D Gaussian Splatting.",
@@ -37,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(f"{__name__}.{name}").register(subparsers)
+    chosen = subparsers.choices.get(command)
+    if chosen is not None and chosen.get_default("add_settings") is not None:
+        chosen.get_default("add_settings")(chosen)
     return parser
 
 
@@ -45,7 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     # 1M-Gaussian view 20 s with spinning threads, 2.6 s passive). The command sets it for its own process before
     # torch loads (the subcommands import it on use); a user's own setting wins. The library never sets it.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(next((word for word in argv if not word.startswith("-")), None))
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()

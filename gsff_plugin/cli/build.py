@@ -14,30 +14,26 @@ def register(subparsers) -> None:
     parser.add_argument("--images", required=True, help="folder the COLMAP image names are relative to")
     parser.add_argument("--gaussians", required=True, help="3DGS: Inria PLY, gsplat checkpoint or nerfstudio PLY")
     parser.add_argument("--out", required=True, help="map folder to write (must not exist unless --overwrite)")
-    parser.add_argument("--method", default="split", choices=["split", "plug", "split-fast", "plug-fast"],
-                        help="split = SplitGS-Loc (default), plug = PlugGS-Loc")
-    parser.add_argument("--features", dest="extractor",
-                        help="feature extractor: disk (default), aliked-n16, aliked-t16, aliked-n32")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    parser.add_argument("--max-size", type=int, help="longest image edge of the working resolution (640)")
-    parser.add_argument("--tau", type=float, help="composition-weight threshold (0.1)")
-    parser.add_argument("--beta", type=float, help="split offset in major-axis scales, in (0, sqrt 3) (1.4)")
-    parser.add_argument("--anchors", type=int, help="sampling anchors (plug 16384, split 32768)")
-    parser.add_argument("--k", type=int, help="Gaussians per anchor group (32)")
-    parser.add_argument("--seed", type=int, help="seed of the anchor draw (0)")
-    parser.add_argument("--sample-at", choices=["auto", "centre", "argmax"],
-                        help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
-                             "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, add_settings=add_settings)
+
+
+def add_settings(parser) -> None:
+    """``--method`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig`` setting."""
+    from ..config import PRESETS, BuildConfig
+    from .options import add_config_arguments
+
+    parser.add_argument("--method", default="split", choices=list(PRESETS),
+                        help="preset: split = SplitGS-Loc (default), plug = PlugGS-Loc, -fast: lighter features")
+    add_config_arguments(parser, BuildConfig, skip=("method",))
 
 
 def run(args) -> int:
+    from ..config import BuildConfig
     from ..pipelines.build import build_map
+    from .options import config_arguments
 
-    build_map(
-        args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
-        overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
-        anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
-    )
+    build_map(args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
+              overwrite=args.overwrite, **config_arguments(args, BuildConfig))
     return 0

@@ -23,13 +23,21 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outputs", type=Path, required=True, help="folder for models, maps, results and the table")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
                         help="scene folder names to run (default: every scene of the dataset found under --dataset)")
-    parser.add_argument("--method", default="split",
-                        help="build preset: split (SplitGS-Loc), plug (PlugGS-Loc), split-fast, plug-fast")
     parser.add_argument("--set", dest="overrides", type=_override, nargs="+", default=[], metavar="KEY=VALUE",
                         help="build settings, e.g. anchors=4096 tau=0.1 extractor=aliked-n16")
-    parser.add_argument("--localizer", default="default", choices=("default", "fast"), help="localizer preset")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     parser.add_argument("--overwrite", action="store_true", help="rebuild maps that exist (default: reuse them)")
+    parser.set_defaults(add_settings=_presets)
+
+
+def _presets(parser: argparse.ArgumentParser) -> None:
+    """``--method`` and ``--localizer``, with the presets of ``config.PRESETS`` and ``localize.LOCALIZER_PRESETS``."""
+    from ..config import PRESETS
+    from ..pipelines.localize import LOCALIZER_PRESETS
+
+    parser.add_argument("--method", default="split", choices=list(PRESETS),
+                        help="build preset: split (SplitGS-Loc), plug (PlugGS-Loc), split-fast, plug-fast")
+    parser.add_argument("--localizer", default="default", choices=list(LOCALIZER_PRESETS), help="localizer preset")
 
 
 def register(subparsers) -> None:

@@ -43,12 +43,6 @@ def register(subparsers) -> None:
         "folder, a 7Scenes pGT file or a Cambridge dataset_test.txt)",
     )
     parser.add_argument(
-        "--gt-format",
-        choices=("auto", "colmap", "pgt", "cambridge", "hloc"),
-        default="auto",
-        help="ground-truth format (default: recognised from the path)",
-    )
-    parser.add_argument(
         "--names",
         nargs="+",
         metavar="NAME",
@@ -70,7 +64,15 @@ def register(subparsers) -> None:
         metavar="OUT.png",
         help="write the trajectory plot(s) and OUT_cumulative.png (error curves)",
     )
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, add_settings=_formats)
+
+
+def _formats(parser: argparse.ArgumentParser) -> None:
+    """``--gt-format``, with the formats of ``eval.readers.GT_FORMATS``."""
+    from ..eval.readers import GT_FORMATS
+
+    parser.add_argument("--gt-format", choices=("auto", *GT_FORMATS), default="auto",
+                        help="ground-truth format (default: recognised from the path)")
 
 
 def _labels(args) -> list[str]:

@@ -14,25 +14,24 @@ def register(subparsers) -> None:
     parser.add_argument("--images", required=True, help="folder the query names are relative to")
     parser.add_argument("--out", required=True, help="results file to write")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    parser.add_argument("--preset", default="default", choices=["default", "sparse", "fast"],
+    parser.set_defaults(func=run, add_settings=add_settings)
+
+
+def add_settings(parser) -> None:
+    """``--preset`` (``localize.LOCALIZER_PRESETS``) and one flag per ``LocalizerConfig`` setting."""
+    from ..pipelines.localize import LOCALIZER_PRESETS, LocalizerConfig
+    from .options import add_config_arguments
+
+    parser.add_argument("--preset", default="default", choices=list(LOCALIZER_PRESETS),
                         help="default: STDLoc's matching and PnP, then 2 rounds of dense refinement; sparse: "
                              "without the refinement; fast: threshold 0.5, 100..1000 RANSAC trials, no refinement")
-    parser.add_argument("--num-keypoints", type=int, help="query keypoints (default 2048)")
-    parser.add_argument("--match-threshold", type=float, help="minimum cosine of a match (default 0; fast 0.5)")
-    parser.add_argument("--mutual", action="store_true", default=None, help="keep mutual nearest neighbours only")
-    parser.add_argument("--ransac-max-error", type=float, help="RANSAC threshold in px at a 640 px longest edge (12)")
-    parser.add_argument("--seed", type=int, help="RANSAC seed (default 0)")
-    parser.add_argument("--refine-iterations", type=int,
-                        help="rounds of dense refinement after the first pose (default 2; 0 = none; needs DISK)")
-    parser.set_defaults(func=run)
+    add_config_arguments(parser, LocalizerConfig)
 
 
 def run(args) -> int:
     from ..pipelines.localize import LocalizerConfig, localize
+    from .options import config_arguments
 
-    config = LocalizerConfig.preset(
-        args.preset, num_keypoints=args.num_keypoints, match_threshold=args.match_threshold, mutual=args.mutual,
-        ransac_max_error=args.ransac_max_error, seed=args.seed, refine_iterations=args.refine_iterations,
-    )
+    config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))
     results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
     return 0 if any(r.success for r in results) else 1

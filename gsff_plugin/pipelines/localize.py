@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,20 +54,24 @@ class LocalizerConfig:
     ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
     resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
     ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
+    Each field's ``metadata["help"]`` is the help of its ``gsff localize`` flag (``cli.options``).
     """
 
-    num_keypoints: int = 2048
-    match_threshold: float = 0.0
-    mutual: bool = False
-    ransac_max_error: float = 12.0
-    min_trials: int = 1000
-    max_trials: int = 100000
-    confidence: float = 0.99999
-    seed: int = 0
-    refine_iterations: int = 2
-    refine_radius: int = 2
-    refine_min_score: float = 0.75
-    refine_max_error: float = 2.0
+    num_keypoints: int = field(default=2048, metadata={"help": "query keypoints"})
+    match_threshold: float = field(default=0.0, metadata={"help": "minimum cosine of a match"})
+    mutual: bool = field(default=False, metadata={"help": "keep mutual nearest neighbours only"})
+    ransac_max_error: float = field(default=12.0, metadata={"help": "RANSAC threshold in px at a 640 px longest edge"})
+    min_trials: int = field(default=1000, metadata={"help": "least RANSAC trials"})
+    max_trials: int = field(default=100000, metadata={"help": "most RANSAC trials"})
+    confidence: float = field(default=0.99999, metadata={"help": "RANSAC confidence, in (0, 1)"})
+    seed: int = field(default=0, metadata={"help": "RANSAC seed"})
+    refine_iterations: int = field(default=2, metadata={
+        "help": "rounds of dense refinement after the first pose (0: none; needs an extractor with dense "
+                "descriptors, DISK)"})
+    refine_radius: int = field(default=2, metadata={"help": "refinement window radius, px"})
+    refine_min_score: float = field(default=0.75, metadata={"help": "least cosine of a refined point"})
+    refine_max_error: float = field(default=2.0, metadata={
+        "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
 
     def __post_init__(self) -> None:
         check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
@@ -82,17 +86,20 @@ class LocalizerConfig:
 
     @staticmethod
     def preset(name: str, **overrides) -> LocalizerConfig:
-        """``default`` (STDLoc's accurate setting, then 2 rounds of dense refinement), ``sparse`` (the same without
-        refinement: STDLoc's sparse stage alone) or ``fast`` (threshold 0.5, 100..1000 RANSAC trials, no
-        refinement)."""
-        presets = {
-            "default": LocalizerConfig(),
-            "sparse": LocalizerConfig(refine_iterations=0),
-            "fast": LocalizerConfig(match_threshold=0.5, min_trials=100, max_trials=1000, refine_iterations=0),
-        }
-        if name not in presets:
-            raise ValueError(f"unknown localizer preset {name!r}; choose one of {sorted(presets)}")
-        return dataclasses.replace(presets[name], **{k: v for k, v in overrides.items() if v is not None})
+        """A preset of ``LOCALIZER_PRESETS`` with some fields replaced (None values ignored)."""
+        if name not in LOCALIZER_PRESETS:
+            raise ValueError(f"unknown localizer preset {name!r}; choose one of {sorted(LOCALIZER_PRESETS)}")
+        settings = {**LOCALIZER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
+        return LocalizerConfig(**settings)
+
+
+LOCALIZER_PRESETS: dict[str, dict] = {
+    "default": {},
+    "sparse": {"refine_iterations": 0},
+    "fast": {"match_threshold": 0.5, "min_trials": 100, "max_trials": 1000, "refine_iterations": 0},
+}
+"""``default``: STDLoc's accurate setting, then 2 rounds of dense refinement; ``sparse``: the same without
+refinement (STDLoc's sparse stage alone); ``fast``: threshold 0.5, 100..1000 RANSAC trials, no refinement."""
 
 
 @dataclass
