@@ -58,6 +58,14 @@ class PreparedScene:
     sources: dict[str, str] = dataclasses.field(default_factory=dict)
 
 
+def scenes_to_run(dataset_root: str | Path, scenes: Iterable[str] | None, known: Iterable[str]) -> list[str]:
+    """``scenes`` if given, else the ``known`` scenes (in that order) with a folder under ``dataset_root``."""
+    found = list(scenes) if scenes else [scene for scene in known if (Path(dataset_root) / scene).is_dir()]
+    if not found:
+        raise InputFileError(f"{dataset_root}: none of the scenes {', '.join(known)} is here; give the dataset root")
+    return found
+
+
 def scaled_camera(camera: pycolmap.Camera, width: int, height: int, where: str = "") -> pycolmap.Camera:
     """A copy of ``camera`` for its images resized to ``width`` x ``height``: focal lengths and principal point
     scaled (COLMAP pixel convention, corner at 0), distortion unchanged. The aspect ratio must be kept (within one

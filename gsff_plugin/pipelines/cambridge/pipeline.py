@@ -36,6 +36,7 @@ from ..datasets import (
     require_images,
     run_scenes,
     scaled_camera,
+    scenes_to_run,
     write_training_model,
 )
 
@@ -134,11 +135,6 @@ def prepare_scene(
     )
 
 
-def available_scenes(dataset_root: str | Path) -> list[str]:
-    """The scenes of ``SCENES`` with a folder under ``dataset_root``, in the paper's order."""
-    return [scene for scene in SCENES if (Path(dataset_root) / scene).is_dir()]
-
-
 def run(
     dataset_root: str | Path,
     gaussians: str | Path | Mapping[str, str | Path],
@@ -157,9 +153,7 @@ def run(
     under ``dataset_root``; ``gaussians`` is a path with ``{scene}`` or a mapping scene -> path."""
     if gt_source not in GT_SOURCES:
         raise InputFileError(f"unknown ground truth {gt_source!r}; use one of {', '.join(GT_SOURCES)}")
-    scenes = list(scenes) if scenes else available_scenes(dataset_root)
-    if not scenes:
-        raise InputFileError(f"{dataset_root}: none of the scenes {', '.join(SCENES)} is here; give the dataset root")
+    scenes = scenes_to_run(dataset_root, scenes, SCENES)
     outputs = Path(outputs)
     prepared = [prepare_scene(dataset_root, scene, outputs / scene, gt_dir, gt_source) for scene in scenes]
     return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,

@@ -41,6 +41,7 @@ from ..datasets import (
     require_images,
     run_scenes,
     scaled_camera,
+    scenes_to_run,
     write_reconstruction,
     write_training_model,
 )
@@ -255,11 +256,6 @@ def prepare_scene(
     )
 
 
-def available_scenes(dataset_root: str | Path) -> list[str]:
-    """The scenes of ``SCENES`` with a folder under ``dataset_root``, in the paper's order."""
-    return [scene for scene in SCENES if (Path(dataset_root) / scene).is_dir()]
-
-
 def run(
     dataset_root: str | Path,
     pgt_dir: str | Path,
@@ -278,9 +274,7 @@ def run(
     """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
     each; writes and returns the report of ``datasets.run_scenes``. ``scenes`` defaults to those found
     under ``dataset_root``; ``gaussians`` and ``train_model`` are paths with ``{scene}`` (or a mapping)."""
-    scenes = list(scenes) if scenes else available_scenes(dataset_root)
-    if not scenes:
-        raise InputFileError(f"{dataset_root}: none of the scenes {', '.join(SCENES)} is here; give the dataset root")
+    scenes = scenes_to_run(dataset_root, scenes, SCENES)
     outputs = Path(outputs)
     prepared = [
         prepare_scene(dataset_root, scene, outputs / scene, pgt_dir, train_poses, train_model, train_stride)
