@@ -484,7 +484,6 @@ def write_rgb(path: Path, image) -> None:
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
     """A tiny synthetic room (exact poses) and its 3DGS, written once for both datasets' layouts."""
-    pytest.importorskip("gsff_plugin.pipelines.build", reason="the map builder (gsff_plugin/build.py) is not there yet")
     from gsff_plugin.adapters.ply import write_ply
 
     from gsff_plugin.synthetic import get_preset, make_scene
