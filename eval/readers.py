@@ -25,10 +25,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 import torch
 from gsff_plugin.adapters import hloc_io
-from gsff_plugin.adapters.colmap import pose_matrix
+from gsff_plugin.adapters.colmap import pose_matrix, read_reconstruction
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError
@@ -179,10 +178,7 @@ def read_colmap(path: str | Path) -> dict[str, np.ndarray]:
             f"{path}: not a COLMAP model folder (no images.bin or images.txt); "
             "give the folder that holds them, e.g. .../sparse/0"
         )
-    try:
-        reconstruction = pycolmap.Reconstruction(str(path))
-    except Exception as error:  # pycolmap raises plain RuntimeError/ValueError on broken files
-        raise InputFileError(f"{path}: pycolmap cannot read this COLMAP model ({error})") from error
+    reconstruction = read_reconstruction(path)
     poses = {}
     for image in reconstruction.images.values():
         if image.has_pose:

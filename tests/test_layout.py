@@ -19,12 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"gsff_plugin": ROOT / "gsff_plugin", "gsff_plugin.adapters": ROOT / "adapters",
                 "gsff_plugin.eval": ROOT / "eval"}
 FORMAT_LIBRARIES = ("pycolmap", "plyfile", "h5py", "cv2")
-"""Outside formats and toolkits: only the adapters and above import them."""
+"""Outside formats and toolkits: only the adapters and the pipelines import them (eval reads through adapters)."""
 FORBIDDEN = {
     "core": ("gsff_plugin.adapters", "gsff_plugin.pipelines", "gsff_plugin.cli", "gsff_plugin.eval",
              *FORMAT_LIBRARIES),
     "adapters": ("gsff_plugin.pipelines", "gsff_plugin.cli", "gsff_plugin.eval"),
-    "eval": ("gsff_plugin.pipelines", "gsff_plugin.cli"),
+    "eval": ("gsff_plugin.pipelines", "gsff_plugin.cli", *FORMAT_LIBRARIES),
     "pipelines": ("gsff_plugin.cli",),
     "package": (),
     "cli": (),
