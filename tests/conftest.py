@@ -6,9 +6,34 @@ demo run (scene -> SplitGS-Loc map -> localized queries) are made once per sessi
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 import gsff_plugin  # noqa: F401  (sets OMP_WAIT_POLICY=PASSIVE unless the environment says otherwise)
+
+GPU_TESTS_ON_CPU = os.environ.get("GSFF_GPU_TESTS_ON_CPU") == "1"
+"""Run the ``gpu`` tests' bodies with the CPU standing in for CUDA: checks their logic on a machine without one."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip ``gpu``-marked tests where torch sees no CUDA device (unless ``GSFF_GPU_TESTS_ON_CPU=1``)."""
+    import torch
+
+    if torch.cuda.is_available() or GPU_TESTS_ON_CPU:
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device (GSFF_GPU_TESTS_ON_CPU=1 runs the body on the CPU)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def gpu_device():
+    """The device the ``gpu`` tests check against the CPU: ``cuda``, or ``cpu`` under GSFF_GPU_TESTS_ON_CPU=1."""
+    import torch
+
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 @pytest.fixture(scope="session")
