@@ -24,6 +24,7 @@ import json
 import os
 import platform
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -234,10 +235,29 @@ def environment() -> tuple[bool, list[dict]]:
     else:
         rows.append({"part": "environment", "measure": "GPU",
                      "measured": f"no CUDA GPU found: CPU half only ({os.cpu_count()} CPU cores)"})
+        listed = nvidia_smi_gpus()
+        if listed and os.environ.get("GSFF_DEVICE_CHECK_CPU") != "1":
+            rows.append({"part": "environment", "measure": "GPU", "status": "FAIL",
+                         "measured": f"nvidia-smi lists {listed} but torch sees no CUDA device: a CPU-only torch "
+                                     "or a driver older than its CUDA build"})
     rows.append({"part": "environment", "measure": "triton",
                  "measured": "installed" if triton_available() else "not installed",
                  "status": "ok" if triton_available() or not cuda else "FAIL"})
     return cuda, rows
+
+
+def nvidia_smi_gpus() -> str:
+    """The GPU names nvidia-smi lists, '' where there is no nvidia-smi or it lists none."""
+    if shutil.which("nvidia-smi") is None:
+        return ""
+    try:
+        listed = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                                text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return ""
+    if listed.returncode != 0:
+        return ""
+    return ", ".join(line.strip() for line in listed.stdout.splitlines() if line.strip())
 
 
 def run_part(part: Part, limit: float, logs: Path) -> list[dict]:

@@ -2,7 +2,7 @@
 
 Measured with ``torch.cuda.max_memory_allocated`` above the level before the call (the scene's own tensors are
 not counted). Marked ``gpu``; under ``GSFF_GPU_TESTS_ON_CPU=1`` the peak resident memory of the process (Linux
-VmHWM) stands in, which also counts allocator slack, so the bounds hold there too with room to spare.
+VmHWM) stands in, which also counts the heap's slack (the aggregation's bound is looser there).
 """
 
 from __future__ import annotations
@@ -32,9 +32,12 @@ def view_bound(num_gaussians: int, pairs: int) -> int:
     return 160 * num_gaussians + 48 * pairs + 64 * MiB
 
 
-def aggregation_bound(num_gaussians: int, entries: int, hits_per_view: int) -> int:
-    """docs/METHOD.md's peak ``24 E + 48 N + 40 h`` bytes, plus 25 % (the CPU allocator runs 10-15 % above it)."""
-    return int(1.25 * model_bytes(num_gaussians, entries, hits_per_view)) + 16 * MiB
+def aggregation_bound(num_gaussians: int, entries: int, hits_per_view: int, device: torch.device) -> int:
+    """docs/METHOD.md's peak ``24 E + 48 N + 40 h`` bytes, plus 25 % on CUDA (allocated bytes: tensors only).
+    The CPU stand-in's resident set also holds the heap's fragmentation (measured 1.4-1.6 times the model at
+    150k hits a view): twice the model there."""
+    factor = 1.25 if device.type == "cuda" else 2.0
+    return int(factor * model_bytes(num_gaussians, entries, hits_per_view)) + 16 * MiB
 
 
 def peak_bytes(device: torch.device, run):
@@ -78,6 +81,6 @@ def test_300_view_aggregation_stays_under_its_bound(gpu_device):
         num_gaussians, fake_hits(num_gaussians, num_views, hits_per_view), device=gpu_device))
     assert sets.view_ids.device.type == gpu_device.type
     assert sets.num_entries == num_views * hits_per_view
-    bound = aggregation_bound(num_gaussians, sets.num_entries, hits_per_view)
+    bound = aggregation_bound(num_gaussians, sets.num_entries, hits_per_view, gpu_device)
     print(f"aggregation of {num_views} views: peak {peak / MiB:.0f} MiB, bound {bound / MiB:.0f} MiB")
     assert peak <= bound
