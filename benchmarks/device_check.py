@@ -65,17 +65,18 @@ class Sizes:
     localize_sizes: tuple[int, ...]
     localize_queries: int
     extractors: tuple[str, ...]
+    extraction_repeats: int
 
 
 GPU_SIZES = Sizes(
     raster_sizes=(1_000_000, 3_000_000), resolutions=("640x480", "1024x768"), raster_views=3,
     scene={"preset": "outdoor", "num_gaussians": 1_000_000},
-    localize_sizes=(100_000, 1_000_000), localize_queries=5, extractors=("disk", "aliked-n16"),
+    localize_sizes=(100_000, 1_000_000), localize_queries=5, extractors=("disk", "aliked-n16"), extraction_repeats=3,
 )
 CPU_SIZES = Sizes(
     raster_sizes=(20_000,), resolutions=("160x120",), raster_views=2,
     scene={"preset": "tiny", "num_gaussians": 4000, "num_train": 4, "num_query": 2, "size": (160, 120)},
-    localize_sizes=(10_000,), localize_queries=2, extractors=(),
+    localize_sizes=(10_000,), localize_queries=2, extractors=("disk",), extraction_repeats=1,
 )
 
 
@@ -195,7 +196,7 @@ def part_localize(sizes: Sizes, device_name: str) -> None:
     for name in sizes.extractors:
         printed = StringIO()
         with redirect_stdout(printed):
-            bench_extraction([name], device, 3)
+            bench_extraction([name], device, sizes.extraction_repeats)
         row("localize", f"{name} extraction, 640x480", printed.getvalue().split(": ", 1)[-1].strip())
 
 
@@ -289,13 +290,14 @@ def _text(value) -> str:
 
 
 def pytest_rows(stdout: str, code: int | None) -> list[dict]:
-    """The summary line of ``pytest -q -ra`` and its failed tests as rows."""
+    """The summary line of ``pytest -q -ra`` and its failed tests as rows; FAIL unless it passed and some ran."""
     lines = stdout.strip().splitlines()
     counts = re.compile(r"\d+ (passed|failed|skipped|errors?|deselected)")
     summary = next((line.strip("= ") for line in reversed(lines) if counts.search(line)), "no summary (see the log)")
     failed = [line.split(" ", 1)[1].split(" - ")[0] for line in lines if line.startswith(("FAILED", "ERROR"))]
+    ran = re.search(r"\d+ passed", summary) is not None  # all skipped on a GPU machine: CUDA unusable to pytest
     rows = [{"part": "gpu tests", "measure": "pytest -m gpu", "measured": summary,
-             "status": "ok" if code == 0 else "FAIL"}]
+             "status": "ok" if code == 0 and ran else "FAIL"}]
     rows += [{"part": "gpu tests", "measure": "failed", "measured": name, "status": "FAIL"} for name in failed]
     return rows
 

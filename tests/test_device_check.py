@@ -58,6 +58,8 @@ def test_cpu_mode_runs_every_part_and_reports_it(cpu_run):
     localized = by_measure[("localize", "queries localized, median error")]
     assert re.match(r"[12] / 2, ", localized)
     assert any(m.startswith("random map of 10,000 points") for p, m in by_measure)
+    extraction = by_measure[("localize", "disk extraction, 640x480")]
+    assert re.fullmatch(r"detect 2048 .+ ms, describe 10k points .+ ms", extraction)
     assert re.fullmatch(r"\d+ s", by_measure[("total", "elapsed (install included)")])
 
 
@@ -91,3 +93,4 @@ def test_pytest_summary_and_failures_become_rows():
     assert rows[0]["measured"] == "1 failed, 3 passed, 1 skipped in 12.30s" and rows[0]["status"] == "FAIL"
     assert rows[1]["measured"] == "tests/test_gpu_raster.py::test_x[gpu]"
     assert device_check.pytest_rows("3 passed in 1.00s\n", 0)[0]["status"] == "ok"
+    assert device_check.pytest_rows("12 skipped, 9 deselected in 9.47s\n", 0)[0]["status"] == "FAIL"  # none ran

@@ -118,14 +118,18 @@ def near_tie_queries(rng, map_rows: np.ndarray, count: int) -> tuple[np.ndarray,
     return (query / np.linalg.norm(query, axis=1, keepdims=True)).astype(np.float32), map_rows.astype(np.float32)
 
 
+@pytest.mark.parametrize("prefilter", ["bfloat16", "float32"])
 @pytest.mark.parametrize("mutual", [False, True])
 @pytest.mark.parametrize("device", DEVICES)
-def test_bfloat16_matching_gives_the_brute_force_winners(mutual, device, gpu_device):
+def test_bfloat16_matching_gives_the_brute_force_winners(prefilter, mutual, device, gpu_device):
+    """bfloat16 screening (and the float32 one that "auto" picks on CUDA) against the brute force."""
     rng = np.random.default_rng(34)
     query, map_rows = near_tie_queries(rng, unit_rows(rng, 20_000, 128), 1500)
     device = on(device, gpu_device)
-    prepared = prepare_map(torch.from_numpy(map_rows).to(device), prefilter="bfloat16")
-    assert prepared.low is not None and prepared.low.dtype == torch.bfloat16 and prepared.low.device == device
+    prepared = prepare_map(torch.from_numpy(map_rows).to(device), prefilter=prefilter)
+    low = prepared.low
+    screened_in_bfloat16 = low is not None and low.dtype == torch.bfloat16 and low.device.type == device.type
+    assert screened_in_bfloat16 == (prefilter == "bfloat16")
     matches = match_descriptors(torch.from_numpy(query).to(device), prepared, threshold=0.2, mutual=mutual)
     assert matches.map_idx.device.type == device.type
     expected = brute_force(query, map_rows, 0.2, mutual)
