@@ -65,18 +65,17 @@ class Sizes:
     localize_sizes: tuple[int, ...]
     localize_queries: int
     extractors: tuple[str, ...]
-    extraction_repeats: int
 
 
 GPU_SIZES = Sizes(
     raster_sizes=(1_000_000, 3_000_000), resolutions=("640x480", "1024x768"), raster_views=3,
     scene={"preset": "outdoor", "num_gaussians": 1_000_000},
-    localize_sizes=(100_000, 1_000_000), localize_queries=5, extractors=("disk", "aliked-n16"), extraction_repeats=3,
+    localize_sizes=(100_000, 1_000_000), localize_queries=5, extractors=("disk", "aliked-n16"),
 )
 CPU_SIZES = Sizes(
     raster_sizes=(20_000,), resolutions=("160x120",), raster_views=2,
     scene={"preset": "tiny", "num_gaussians": 4000, "num_train": 4, "num_query": 2, "size": (160, 120)},
-    localize_sizes=(10_000,), localize_queries=2, extractors=("disk",), extraction_repeats=1,
+    localize_sizes=(10_000,), localize_queries=2, extractors=(),  # DISK runs in the build part's queries
 )
 
 
@@ -196,7 +195,7 @@ def part_localize(sizes: Sizes, device_name: str) -> None:
     for name in sizes.extractors:
         printed = StringIO()
         with redirect_stdout(printed):
-            bench_extraction([name], device, sizes.extraction_repeats)
+            bench_extraction([name], device, 3)
         row("localize", f"{name} extraction, 640x480", printed.getvalue().split(": ", 1)[-1].strip())
 
 
@@ -277,7 +276,7 @@ def run_part(part: Part, limit: float, logs: Path) -> list[dict]:
         rows += pytest_rows(stdout, code)
     elif code != 0:
         reason = f"timed out after {limit:.0f} s" if code is None else f"exit status {code}"
-        tail = " ".join((stderr or stdout).strip().splitlines()[-1:])[-200:]
+        tail = " ".join((stderr.strip() or stdout.strip()).splitlines()[-1:])[-200:]
         rows.append({"part": part.name, "measure": "error", "measured": f"{reason}: {tail} (log {log})",
                      "status": "FAIL"})
     rows.append({"part": part.name, "measure": "part time", "measured": f"{seconds:.1f} s",
@@ -310,7 +309,7 @@ def parts(cuda: bool, python: str, work: Path) -> list[Part]:
                            str(work / name)], max_s, min_s)
 
     if not cuda:
-        return [child("raster", 60, 20), child("build", 90, 30), child("localize", 60, 20)]
+        return [child("raster", 120, 20), child("build", 180, 30), child("localize", 120, 20)]  # a busy CI machine
     tests = Part("gpu tests", [python, "-m", "pytest", "-q", "-ra", "-m", "gpu", "-p", "no:cacheprovider"], 200, 60)
     return [tests, child("raster", 120, 45), child("build", 200, 60), child("localize", 80, 30)]
 

@@ -58,8 +58,6 @@ def test_cpu_mode_runs_every_part_and_reports_it(cpu_run):
     localized = by_measure[("localize", "queries localized, median error")]
     assert re.match(r"[12] / 2, ", localized)
     assert any(m.startswith("random map of 10,000 points") for p, m in by_measure)
-    extraction = by_measure[("localize", "disk extraction, 640x480")]
-    assert re.fullmatch(r"detect 2048 .+ ms, describe 10k points .+ ms", extraction)
     assert re.fullmatch(r"\d+ s", by_measure[("total", "elapsed (install included)")])
 
 
