@@ -12,6 +12,29 @@ import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # the environment's own setting wins
 
+GPU_TESTS_ON_CPU = os.environ.get("GSFF_GPU_TESTS_ON_CPU") == "1"
+"""Run the ``gpu`` tests' bodies with the CPU standing in for CUDA: checks their logic on a machine without one."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Skip ``gpu``-marked tests where torch sees no CUDA device (unless ``GSFF_GPU_TESTS_ON_CPU=1``)."""
+    import torch
+
+    if torch.cuda.is_available() or GPU_TESTS_ON_CPU:
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device (GSFF_GPU_TESTS_ON_CPU=1 runs the body on the CPU)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture(scope="session")
+def gpu_device():
+    """The device the ``gpu`` tests check against the CPU: ``cuda``, or ``cpu`` under GSFF_GPU_TESTS_ON_CPU=1."""
+    import torch
+
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
 
 @pytest.fixture(scope="session")
 def demo_scene():
