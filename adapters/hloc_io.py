@@ -31,11 +31,18 @@ def num_camera_params(model: str) -> int:
 
 
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines."""
+    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines.
+
+    UTF-8, with or without a byte-order mark; a binary or otherwise undecodable file is an InputFileError.
+    """
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as error:
         raise InputFileError(f"{path}: cannot read ({error})") from error
+    except UnicodeDecodeError as error:
+        raise InputFileError(
+            f"{path}: not a text file ({error.reason} at byte {error.start}); give the UTF-8 text file"
+        ) from None
     lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), start=1)]
     return [(number, fields) for number, fields in lines if fields and not fields[0].startswith("#")]
 
@@ -98,24 +105,43 @@ def write_results(path: str | Path, poses: dict[str, np.ndarray]) -> None:
 
 
 def read_results(path: str | Path) -> dict[str, np.ndarray]:
-    """World-to-camera 4x4 float64 poses by name. Non-unit quaternions are normalised (with one warning)."""
+    """World-to-camera 4x4 float64 poses by name. Non-unit quaternions are normalised (with one warning).
+
+    Like the reference evaluators, only the first 8 fields of a line are read: numeric columns after the pose
+    (DSAC*'s two, ACE's errors and inlier count) are ignored with one notice; non-numeric ones are an error.
+    """
     path = Path(path)
     names, rows, seen = [], [], set()
+    extra_lines, extra_columns = 0, 0
     for number, fields in _data_lines(path):
         where = f"{path}:{number}"
-        if len(fields) != 8:
+        if len(fields) < 8:
             raise InputFileError(f"{where}: expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}")
         try:
             values = [float(value) for value in fields[1:]]
         except ValueError as error:
-            raise InputFileError(f"{where}: bad number ({error})") from error
+            raise InputFileError(
+                f"{where}: bad number ({error}); fields after the name must be numbers "
+                "('name qw qx qy qz tx ty tz', then optional numeric columns, which are ignored)"
+            ) from None
+        if len(fields) > 8:
+            extra_lines, extra_columns = extra_lines + 1, max(extra_columns, len(fields) - 8)
+            values = values[:7]
         if not all(map(math.isfinite, values)):
-            raise InputFileError(f"{where}: non-finite value (NaN or inf) in {' '.join(fields)!r}")
+            raise InputFileError(f"{where}: non-finite value (NaN or inf) in {' '.join(fields[:8])!r}")
         if fields[0] in seen:
             raise InputFileError(f"{where}: image {fields[0]!r} appears twice")
         seen.add(fields[0])
         names.append(fields[0])
         rows.append(values)
+    if extra_lines:
+        logger.info(
+            "%s: read the pose 'name qw qx qy qz tx ty tz' of each line and ignored up to %d extra numeric "
+            "column(s) after it on %d line(s)",
+            path,
+            extra_columns,
+            extra_lines,
+        )
     if not rows:
         return {}
     rows = np.asarray(rows, dtype=np.float64)

@@ -31,6 +31,7 @@ from .pipeline_common import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
+    check_outputs_folder,
     image_size,
     read_name_list,
     require_images,
@@ -162,6 +163,7 @@ def run(
     if not scenes:
         raise InputFileError(f"{dataset_root}: none of the scenes {', '.join(SCENES)} is here; give the dataset root")
     outputs = Path(outputs)
+    check_outputs_folder(outputs, {"dataset": dataset_root, "gt_dir": gt_dir or Path(dataset_root) / HLOC_GT_DIR})
     prepared = [prepare_scene(dataset_root, scene, outputs / scene, gt_dir, gt_source) for scene in scenes]
     return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
                       localizer_config=localizer_config, **build_overrides)

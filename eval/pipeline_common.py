@@ -27,15 +27,17 @@ import pycolmap
 from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 
 from gsff_plugin import logger
-from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.errors import InputFileError, InvalidConfigError, NameMismatchError, UnsupportedCameraError
 
 from . import metrics, report
+from .output_checks import check_outputs
 
 MODEL_DIR = "model_train"
 QUERY_LIST = "query_list_with_intrinsics.txt"
 MAP_DIR = "map"
 RESULTS_FILE = "results.txt"
 REPORT_STEM = "benchmark"
+REPORT_SUFFIXES = (".md", ".json", "_errors.csv")
 METHOD_LABELS = {"split": "SplitGS-Loc", "plug": "PlugGS-Loc"}
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -344,13 +346,25 @@ def run_scenes(
         "wall_seconds": time.perf_counter() - start,
     }
     tables = benchmark_tables(dataset, label, records, average)
-    atomic_write_text(outputs / f"{REPORT_STEM}.md", tables)
-    report.write_json(result, outputs / f"{REPORT_STEM}.json")
-    report.write_csv(errors, outputs / f"{REPORT_STEM}_errors.csv")
+    markdown, json_path, csv_path = (outputs / f"{REPORT_STEM}{suffix}" for suffix in REPORT_SUFFIXES)
+    atomic_write_text(markdown, tables)
+    report.write_json(result, json_path)
+    report.write_csv(errors, csv_path)
     print(tables)
-    logger.info("wrote %s, %s and %s", *(outputs / f"{REPORT_STEM}{suffix}" for suffix in (".md", ".json",
-                                                                                            "_errors.csv")))
+    logger.info("wrote %s, %s and %s", markdown, json_path, csv_path)
     return result
+
+
+def check_outputs_folder(outputs: str | Path, inputs: Mapping[str, str | Path | None]) -> None:
+    """Before any work: ``outputs`` is none of the input folders (``{setting: path}``, None skipped), whose files
+    the per-scene outputs would replace, and the dataset reports under it can be written."""
+    outputs = Path(outputs)
+    given = [(what, Path(path)) for what, path in inputs.items() if path is not None]
+    for what, path in given:
+        if path.exists() and outputs.resolve() == path.resolve():
+            raise InvalidConfigError(f"outputs {outputs} is the input {what} {path}; give the outputs a folder of "
+                                     "their own")
+    check_outputs([("outputs", outputs / f"{REPORT_STEM}{suffix}") for suffix in REPORT_SUFFIXES], given)
 
 
 def parse_override(text: str) -> tuple[str, object]:

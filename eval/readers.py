@@ -4,15 +4,18 @@ Every pose is a float64 (4,4) world-to-camera matrix (``p_cam = R p_world + t``)
 w, x, y, z. Names are kept exactly as written (``seq-01/frame-000000.color.png``, ``seq2/frame00001.png``).
 
 Formats:
-- hloc results: ``name qw qx qy qz tx ty tz`` per line (``#`` comments and blank lines allowed), read by
-  ``gsff_plugin.adapters.hloc_io``.
+- hloc results: ``name qw qx qy qz tx ty tz`` per line (``#`` comments and blank lines allowed; numeric columns
+  after the pose, as DSAC* and ACE write, ignored), read by ``gsff_plugin.adapters.hloc_io``.
+- query lists: an hloc query list (``name MODEL width height params...``) or one name a line; the first field of
+  each line is the name.
 - 7Scenes pseudo ground truth (Brachmann et al. 2021): ``name qw qx qy qz tx ty tz f``, f the focal length in
   pixels at 640x480 (principal point at the image centre).
 - Cambridge Landmarks ``dataset_{train,test}.txt``: 3 header lines, then ``name X Y Z W P Q R`` with
   (X, Y, Z) the camera centre and (W, P, Q, R) the world-to-camera rotation, so ``t = -R C``.
 - a COLMAP model folder (``images.bin`` or ``images.txt``): the registered images by name.
 
-Bad lines raise :class:`InputFileError` naming the file and line; in ground-truth files a quaternion whose
+Text files are UTF-8 (a leading byte-order mark is ignored). Bad lines raise :class:`InputFileError` naming
+the file and line; in ground-truth files a quaternion whose
 norm is off 1 by more than ``QUATERNION_NORM_TOLERANCE`` is normalised with a warning (files with 6 decimals
 are off by ~1e-6).
 """
@@ -20,7 +23,8 @@ are off by ~1e-6).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections import defaultdict
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -29,7 +33,7 @@ import torch
 from gsff_plugin.adapters import hloc_io
 
 from gsff_plugin import logger
-from gsff_plugin.errors import InputFileError
+from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.gaussians import quaternion_to_matrix
 
 GT_FORMATS = ("colmap", "pgt", "cambridge", "hloc")
@@ -43,8 +47,8 @@ CAMBRIDGE_LAYOUT = "name X Y Z W P Q R"
 
 @contextmanager
 def _open_text(path: Path) -> Iterator[Iterator[str]]:
-    """The lines of a UTF-8 text file; a binary or otherwise undecodable file raises InputFileError."""
-    with open(path, encoding="utf-8") as handle:
+    """The lines of a UTF-8 text file (a byte-order mark skipped); an undecodable file raises InputFileError."""
+    with open(path, encoding="utf-8-sig") as handle:
         try:
             yield handle
         except UnicodeDecodeError as error:
@@ -133,14 +137,94 @@ def read_results(path: str | Path) -> dict[str, np.ndarray]:
     """An hloc results file (``name qw qx qy qz tx ty tz``, world-to-camera) as ``{name: (4,4)}``.
 
     Parsed by ``adapters.hloc_io.read_results`` (line-numbered errors, non-unit quaternions normalised with a
-    warning); a file without any pose line is an error here, since there is nothing to score.
+    warning, numeric columns after the pose ignored). A file without any pose line (a run where nothing
+    localized) gives ``{}`` with a warning: every query then counts as not localized.
     """
     poses = hloc_io.read_results(path)
     if not poses:
-        raise InputFileError(
-            f"{path}: the results file holds no pose lines ('{RESULTS_LAYOUT}'); empty or the wrong file?"
-        )
+        logger.warning("%s: holds no pose lines ('%s'); every query counts as not localized", path, RESULTS_LAYOUT)
     return poses
+
+
+def read_hloc_gt(path: str | Path) -> dict[str, np.ndarray]:
+    """Ground truth in hloc's results format (``gsff synth``'s ``queries_gt.txt``); it must hold poses."""
+    poses = hloc_io.read_results(path)
+    if not poses:
+        raise InputFileError(f"{path}: the ground-truth file holds no pose lines ('{RESULTS_LAYOUT}')")
+    return poses
+
+
+def read_query_names(path: str | Path) -> list[str]:
+    """The query names of an hloc query list (``name MODEL width height params...``) or of a list of names (one
+    a line): the first field of each non-blank, non-``#`` line, in file order, each once."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(
+            f"{path}: no such file; give the query list (hloc's 'name MODEL width height params...' or one name a line)"
+        )
+    names: list[str] = []
+    first_line: dict[str, int] = {}
+    with _open_text(path) as handle:
+        for number, line in enumerate(handle, start=1):
+            fields = line.split()
+            if not fields or fields[0].startswith("#"):
+                continue
+            if fields[0] in first_line:
+                raise InputFileError(
+                    f"{path}:{number}: query {fields[0]!r} is already listed on line {first_line[fields[0]]}; "
+                    "keep one line per query"
+                )
+            first_line[fields[0]] = number
+            names.append(fields[0])
+    if not names:
+        raise InputFileError(f"{path}: the query list names no image; empty or the wrong file?")
+    return names
+
+
+def match_suffix_names(
+    estimates: Mapping[str, np.ndarray], gt_names: Iterable[str], path: str | Path
+) -> dict[str, np.ndarray]:
+    """``estimates`` with each name that is not a ground-truth name but the tail of exactly one (``frame.png``
+    or ``seq1/frame.png`` for ``.../seq1/frame.png``, as hloc's ``localize_sfm`` writes without
+    ``prepend_camera_name``) renamed to it, with one notice.
+
+    A tail shared by several ground-truth names, or one whose full name also has an estimate, raises
+    :class:`NameMismatchError` naming an example (``path`` is the results file).
+    """
+    gt_names = list(gt_names)
+    known = set(gt_names)
+    loose = [name for name in estimates if name not in known]
+    if not loose:
+        return dict(estimates)
+    by_tail: dict[str, list[str]] = defaultdict(list)
+    for name in gt_names:
+        parts = name.split("/")
+        for start in range(1, len(parts)):
+            by_tail["/".join(parts[start:])].append(name)
+    renamed = {}
+    for name in loose:
+        candidates = by_tail.get(name, [])
+        if len(candidates) > 1:
+            raise NameMismatchError(
+                f"{path}: result {name!r} is the end of {len(candidates)} ground-truth names ({candidates[0]!r}, "
+                f"{candidates[1]!r}{', ...' if len(candidates) > 2 else ''}); write the results with full image "
+                "names (hloc: localize_sfm with prepend_camera_name=True, or the names of the query list)"
+            )
+        if candidates:
+            if candidates[0] in estimates:
+                raise NameMismatchError(
+                    f"{path}: both {name!r} and {candidates[0]!r} have a pose; keep one line per image"
+                )
+            renamed[name] = candidates[0]
+    if renamed:
+        example = next(iter(renamed.items()))
+        logger.info(
+            "%s: matched %d result name(s) to the ground-truth name they end (e.g. %r -> %r)",
+            path,
+            len(renamed),
+            *example,
+        )
+    return {renamed.get(name, name): pose for name, pose in estimates.items()}
 
 
 def read_pgt(path: str | Path) -> dict[str, np.ndarray]:
@@ -251,7 +335,7 @@ def read_gt(path: str | Path, gt_format: str = "auto") -> dict[str, np.ndarray]:
     """Ground-truth poses ``{name: (4,4) cam_from_world}`` from ``path`` in ``gt_format`` (or detected)."""
     if gt_format == "auto":
         gt_format = detect_gt_format(path)
-    readers = {"colmap": read_colmap, "pgt": read_pgt, "cambridge": read_cambridge, "hloc": read_results}
+    readers = {"colmap": read_colmap, "pgt": read_pgt, "cambridge": read_cambridge, "hloc": read_hloc_gt}
     if gt_format not in readers:
         raise InputFileError(f"unknown ground-truth format {gt_format!r}; use auto, {', '.join(GT_FORMATS)}")
     return readers[gt_format](path)

@@ -37,6 +37,7 @@ from .pipeline_common import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
+    check_outputs_folder,
     image_size,
     require_images,
     run_scenes,
@@ -282,6 +283,7 @@ def run(
     if not scenes:
         raise InputFileError(f"{dataset_root}: none of the scenes {', '.join(SCENES)} is here; give the dataset root")
     outputs = Path(outputs)
+    check_outputs_folder(outputs, {"dataset": dataset_root, "pgt": pgt_dir})
     prepared = [
         prepare_scene(dataset_root, scene, outputs / scene, pgt_dir, train_poses, train_model, train_stride)
         for scene in scenes

@@ -157,3 +157,45 @@ def test_query_list_unknown_model_and_bad_params(tmp_path):
     path.write_text("bad.png PINHOLE 640 480.5 500 500 320 240\n")
     with pytest.raises(InputFileError, match=r"q.txt:1: bad number"):
         read_query_list(path)
+
+
+def test_extra_numeric_columns_are_ignored_with_one_notice(tmp_path, caplog):
+    """DSAC* appends two numbers to each pose, ACE its errors and inlier count: the pose is the first 8 fields."""
+    (tmp_path / "r.txt").write_text(
+        "a.png 0.5 0.5 0.5 0.5 1 2 3 0.266396 0.009945\n"  # DSAC*-like, 10 fields
+        f"b.png {' '.join(map(str, QUARTER_Q))} -1 0 4 0.4 nan 1203\n"  # ACE-like, 11 fields (a nan error)
+        "c.png 1 0 0 0 0 0 0\n"
+    )
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.INFO, logger="gsff_plugin"):
+            poses = read_results(tmp_path / "r.txt")
+    finally:
+        logger.removeHandler(caplog.handler)
+    np.testing.assert_allclose(poses["a.png"], pose(CYCLE_R, [1, 2, 3]), atol=1e-15)
+    np.testing.assert_allclose(poses["b.png"], pose(QUARTER_R, [-1, 0, 4]), atol=1e-15)
+    np.testing.assert_array_equal(poses["c.png"], np.eye(4))
+    notices = [record.getMessage() for record in caplog.records]
+    assert len(notices) == 1 and "ignored up to 3 extra numeric column(s)" in notices[0]
+    assert "on 2 line(s)" in notices[0]
+
+
+def test_non_numeric_extra_column_is_an_error(tmp_path):
+    (tmp_path / "r.txt").write_text("a.png 1 0 0 0 1 2 3\nb.png 1 0 0 0 1 2 3 0.5 converged\n")
+    with pytest.raises(InputFileError, match=r"r.txt:2: bad number .*'converged'"):
+        read_results(tmp_path / "r.txt")
+
+
+def test_byte_order_mark_does_not_lose_the_first_pose(tmp_path):
+    (tmp_path / "r.txt").write_bytes("a.png 1 0 0 0 1 2 3\nb.png 1 0 0 0 0 0 0\n".encode("utf-8-sig"))
+    poses = read_results(tmp_path / "r.txt")
+    assert list(poses) == ["a.png", "b.png"]
+    np.testing.assert_array_equal(poses["a.png"][:3, 3], [1, 2, 3])
+    (tmp_path / "c.txt").write_bytes("# comment after a BOM\nc.png 1 0 0 0 0 0 0\n".encode("utf-8-sig"))
+    assert list(read_results(tmp_path / "c.txt")) == ["c.png"]
+
+
+def test_binary_results_file_is_a_clear_error(tmp_path):
+    (tmp_path / "r.bin").write_bytes(bytes(range(128, 256)) * 4)
+    with pytest.raises(InputFileError, match=r"r.bin: not a text file"):
+        read_results(tmp_path / "r.bin")

@@ -4,6 +4,7 @@ import csv
 import json
 from pathlib import Path
 
+import pycolmap
 import pytest
 from shared_data import PGT_7SCENES as PGT
 from shared_data import needs_pgt
@@ -87,8 +88,8 @@ def test_one_scene_json_unmatched_names_and_extra_thresholds(tmp_path, caplog, m
 @pytest.mark.parametrize(
     ("lines", "message"),
     [
-        ([], "holds no pose lines"),
         (["a.png 1 0 0 0 1 2"], "results.txt:1: expected 8 fields"),
+        (["a.png 1 0 0 0 1 2 3 0.1 x"], "results.txt:1: bad number"),
         (["a.png 1 0 0 0 nan 2 3"], "results.txt:1: non-finite value"),
         (["b.png 1 0 0 0 1 2 3"], "none of the 1 estimated names matches"),
     ],
@@ -104,13 +105,153 @@ def test_bad_results_exit_with_code_2_and_a_clear_message(tmp_path, caplog, monk
     assert not (tmp_path / "eval.json").exists()
 
 
-def test_bad_arguments_are_usage_errors(tmp_path, capfd):
+def test_bad_arguments_are_usage_errors(tmp_path, capfd, caplog, monkeypatch):
+    monkeypatch.setattr(logger, "propagate", True)
     gt = write(tmp_path / "gt_test.txt", ["a.png 1 0 0 0 0 0 0 525"])
     results = write(tmp_path / "results.txt", ["a.png 1 0 0 0 0 0 0"])
-    with pytest.raises(SystemExit, match="one --gt for all results files or one per file"):
-        main(["eval", "--results", str(results), str(results), "--gt", str(gt), str(gt), str(gt)])
-    with pytest.raises(SystemExit, match="same name"):
-        main(["eval", "--results", str(results), str(results), "--gt", str(gt)])
+    assert main(["eval", "--results", str(results), str(results), "--gt", str(gt), str(gt), str(gt)]) == 2
+    assert "one --gt for all results files or one per file (2), not 3" in caplog.text
+    assert main(["eval", "--results", str(results), str(results), "--gt", str(gt), "--queries", *[str(gt)] * 3]) == 2
+    assert "one --queries for all results files or one per file (2), not 3" in caplog.text
+    assert main(["eval", "--results", str(results), str(results), "--gt", str(gt)]) == 2
+    assert "same name" in caplog.text
     with pytest.raises(SystemExit):
         main(["eval", "--results", str(results), "--gt", str(gt), "--thresholds", "10cm"])
     assert "e.g. 10cm,1deg" in capfd.readouterr().err
+
+
+def colmap_model(folder: Path, names: list[str]) -> Path:
+    """A COLMAP model (binary) with one image per name, image i at camera centre (0, 0, -i): t = (0, 0, i)."""
+    reconstruction = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="PINHOLE", width=640, height=480, params=[500, 500, 320, 240])
+    camera.camera_id = 1
+    reconstruction.add_camera_with_trivial_rig(camera)
+    for i, name in enumerate(names):
+        image = pycolmap.Image(name=name, camera_id=1, image_id=i + 1)
+        reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(), [0, 0, i]))
+    folder.mkdir()
+    reconstruction.write(folder)
+    return folder
+
+
+def eval_json(tmp_path: Path, *args: str) -> tuple[int, dict | None]:
+    out = tmp_path / "eval.json"
+    out.unlink(missing_ok=True)
+    code = main(["eval", *args, "--json", str(out)])
+    return code, json.loads(out.read_text()) if out.exists() else None
+
+
+def test_queries_score_only_the_listed_images(tmp_path, caplog, monkeypatch):
+    monkeypatch.setattr(logger, "propagate", True)
+    gt = write(tmp_path / "gt_test.txt", [f"{name} 1 0 0 0 0 0 0 525" for name in "abcd"])
+    results = write(tmp_path / "results.txt", [
+        "a 1 0 0 0 0 0 0",  # exact
+        "b 1 0 0 0 0.08 0 0",  # 8 cm off
+        "d 1 0 0 0 0 0 0",  # ground truth, not listed: ignored
+    ])  # fmt: skip
+    queries = write(tmp_path / "queries.txt", ["b PINHOLE 640 480 500 500 320 240", "a PINHOLE 640 480 500 500 320 240",
+                                               "c PINHOLE 640 480 500 500 320 240"])  # fmt: skip
+    code, report = eval_json(tmp_path, "--results", str(results), "--gt", str(gt), "--queries", str(queries))
+    assert code == 0
+    assert report["num_queries"] == 3 and report["num_localized"] == 2 and report["unmatched"] == ["d"]
+    assert report["recall"]["5cm5deg"] == pytest.approx(1 / 3) and report["recall"]["25cm2deg"] == pytest.approx(2 / 3)
+    assert report["median_t_cm"] == pytest.approx(8.0)  # median of 0, 8, inf cm
+    names = write(tmp_path / "names.txt", ["c", "d"])  # a plain list of names
+    code, report = eval_json(tmp_path, "--results", str(results), "--gt", str(gt), "--queries", str(names))
+    assert code == 0 and report["num_queries"] == 2 and report["num_localized"] == 1
+    assert report["recall"]["1cm1deg"] == 0.5 and sorted(report["unmatched"]) == ["a", "b"]
+    unknown = write(tmp_path / "unknown.txt", ["a", "z"])
+    code, report = eval_json(tmp_path, "--results", str(results), "--gt", str(gt), "--queries", str(unknown))
+    assert code == 2 and report is None
+    assert "unknown.txt: 1 of the 2 listed queries have no pose in the ground truth" in caplog.text
+    assert "(e.g. 'z')" in caplog.text
+
+
+def test_queries_leave_the_training_views_of_a_colmap_model_out(tmp_path, caplog, monkeypatch):
+    """The README's example: the ground truth is a COLMAP model of every view, results exist for the queries."""
+    monkeypatch.setattr(logger, "propagate", True)
+    train, query = [f"train/{i}.png" for i in range(3)], [f"query/{i}.png" for i in range(2)]
+    gt = colmap_model(tmp_path / "gt", train + query)
+    results = write(tmp_path / "results.txt", ["query/0.png 1 0 0 0 0 0 3", "query/1.png 1 0 0 0 0 0 4"])
+    queries = write(tmp_path / "queries.txt", query)
+    code, report = eval_json(tmp_path, "--results", str(results), "--gt", str(gt))
+    assert code == 0 and report["num_queries"] == 5 and report["recall"]["1cm1deg"] == pytest.approx(0.4)
+    assert "scoring all 5 registered images of this COLMAP model, training views included" in caplog.text
+    code, report = eval_json(tmp_path, "--results", str(results), "--gt", str(gt), "--queries", str(queries))
+    assert code == 0 and report["num_queries"] == 2 and report["recall"]["1cm1deg"] == 1.0
+    assert report["median_t_cm"] == pytest.approx(0.0)
+
+
+def test_empty_results_score_zero_when_the_queries_are_known(tmp_path, caplog, monkeypatch):
+    monkeypatch.setattr(logger, "propagate", True)
+    empty = write(tmp_path / "results.txt", [])
+    gt = write(tmp_path / "gt_test.txt", [f"{name} 1 0 0 0 0 0 0 525" for name in "abc"])
+    code, report = eval_json(tmp_path, "--results", str(empty), "--gt", str(gt))
+    assert code == 0 and report["num_queries"] == 3 and report["num_localized"] == 0
+    assert set(report["recall"].values()) == {0.0} and report["median_t_cm"] is None  # inf
+    model = colmap_model(tmp_path / "gt", ["train/0.png", "query/0.png", "query/1.png"])
+    code, report = eval_json(tmp_path, "--results", str(empty), "--gt", str(model))
+    assert code == 2 and report is None and "pass --queries LIST" in caplog.text
+    queries = write(tmp_path / "queries.txt", ["query/0.png", "query/1.png"])
+    code, report = eval_json(tmp_path, "--results", str(empty), "--gt", str(model), "--queries", str(queries))
+    assert code == 0 and report["num_queries"] == 2 and report["recall"]["500cm10deg"] == 0.0
+
+
+@needs_pgt
+def test_dsac_estimates_with_base_names_score_as_with_full_names(tmp_path, caplog, monkeypatch):
+    """DSAC*'s 10-column file, names cut to hloc's basenames, scored on the seq-03 queries of chess."""
+    monkeypatch.setattr(logger, "propagate", True)
+    lines = (PGT / "estimates" / "sfm" / "7scenes" / "chess_dsac_rgb.txt").read_text().splitlines()
+    seq03 = [line for line in lines if line.startswith("seq-03/")]
+    full = write(tmp_path / "full.txt", seq03)
+    base = write(tmp_path / "base.txt", [line.removeprefix("seq-03/") for line in seq03])
+    queries = write(tmp_path / "queries.txt", [line.split()[0] for line in seq03])
+    gt = str(PGT / "pgt" / "sfm" / "7scenes" / "chess_test.txt")
+    code, expected = eval_json(tmp_path, "--results", str(full), "--gt", gt, "--queries", str(queries))
+    assert code == 0 and expected["num_queries"] == expected["num_localized"] == len(seq03) == 1000
+    code, report = eval_json(tmp_path, "--results", str(base), "--gt", gt, "--queries", str(queries))
+    assert code == 0 and report == expected
+    assert "ignored up to 2 extra numeric column(s)" in caplog.text and "matched 1000 result name(s)" in caplog.text
+    code, report = eval_json(tmp_path, "--results", str(base), "--gt", gt)  # seq-03 and seq-05: ambiguous
+    assert code == 2 and report is None
+    assert "result 'frame-000000.color.png' is the end of 2 ground-truth names" in caplog.text
+
+
+def test_outputs_that_would_overwrite_an_input_are_refused_before_work(tmp_path, caplog, monkeypatch):
+    monkeypatch.setattr(logger, "propagate", True)
+    results = write(tmp_path / "results.txt", ["a.png 1 0 0 0 0 0 0"])
+    gt = write(tmp_path / "gt_test.txt", ["a.png 1 0 0 0 0 0 0 525"])
+    queries = write(tmp_path / "queries.txt", ["a.png"])
+    model = colmap_model(tmp_path / "model", ["a.png"])
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "link.txt").symlink_to(results)
+    inputs = {path: path.read_bytes() for path in (results, gt, queries, model / "images.bin")}
+    base = ["eval", "--results", str(results), "--gt", str(gt), "--queries", str(queries)]
+    cases = [
+        (["--json", str(tmp_path / "sub" / ".." / "results.txt")], "--json", f"--results {results}"),
+        (["--json", str(tmp_path / "link.txt")], "--json", f"--results {results}"),
+        (["--plot", str(gt)], "--plot", f"--gt {gt}"),
+        (["--csv", str(queries)], "--csv", f"--queries {queries}"),
+        (["--plot", str(tmp_path / "gt_test.png")], "--plot", f"--gt {gt}"),
+    ]
+    (tmp_path / "gt_test_cumulative.png").symlink_to(gt)  # --plot X.png also writes X_cumulative.png
+    for extra, option, target in cases:
+        caplog.clear()
+        assert main(base + extra) == 2, extra
+        assert f"{option} " in caplog.text and f"would overwrite the input {target}" in caplog.text, caplog.text
+    caplog.clear()
+    assert main(["eval", "--results", str(results), "--gt", str(model), "--json", str(model / "images.bin")]) == 2
+    assert "would overwrite the input --gt" in caplog.text
+    caplog.clear()
+    assert main(base + ["--json", str(tmp_path / "sub")]) == 2
+    assert f"--json {tmp_path / 'sub'}: is a folder; give a file name" in caplog.text
+    caplog.clear()
+    assert main(base + ["--json", str(results / "eval.json")]) == 2
+    assert f"{results} is a file, not a folder" in caplog.text
+    caplog.clear()
+    assert main(base + ["--json", str(tmp_path / "same.json"), "--csv", str(tmp_path / "same.json")]) == 2
+    assert "--csv" in caplog.text and "is also --json" in caplog.text
+    assert {path: path.read_bytes() for path in inputs} == inputs
+    assert sorted(path.name for path in tmp_path.iterdir()) == sorted(
+        ["results.txt", "gt_test.txt", "queries.txt", "model", "sub", "link.txt", "gt_test_cumulative.png"]
+    )

@@ -3,6 +3,10 @@
 A subcommand module defines ``register(subparsers)``, which adds its parser and sets ``func`` (a callable
 taking the parsed arguments and returning an exit code). Heavy imports happen inside ``func`` so that
 ``gsff --help`` stays fast.
+
+Errors end in one line on stderr, never a traceback (``gsff --debug`` shows it): a :class:`GSFFError` (a mistake
+in a setting or an input, the message naming it and the fix) and an ``OSError`` on a named path (missing,
+unreadable, disk full) exit with code 2, Ctrl-C with 130. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -33,25 +37,44 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"gsff-plugin {__version__}")
     parser.add_argument("--quiet", action="store_true", help="only warnings and errors, no progress bars")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error or of Ctrl-C")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMAND_MODULES:
         importlib.import_module(f"{__name__}.{name}").register(subparsers)
     return parser
 
 
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+"""Exit codes: a user's mistake (also argparse's for bad arguments), and Ctrl-C (128 + SIGINT, as shells do)."""
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
-        return 0
-    if args.quiet:
-        logger.setLevel(logging.WARNING)
+    args = None
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 0
+        if args.quiet:
+            logger.setLevel(logging.WARNING)
         return int(args.func(args) or 0)
     except GSFFError as error:
+        if args is not None and args.debug:
+            raise
         logger.error("%s", error)
-        return 2
+        return EXIT_USER_ERROR
+    except OSError as error:
+        if error.filename is None or (args is not None and args.debug):
+            raise
+        logger.error("%s; check that path (gsff --debug shows where it failed)", error)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        if args is not None and args.debug:
+            raise
+        logger.error("interrupted")
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -62,6 +62,16 @@ def register(subparsers) -> None:
         metavar="T",
         help="extra recall thresholds besides hloc's, e.g. 10cm,1deg 0.5m,5deg",
     )
+    parser.add_argument(
+        "--queries",
+        type=Path,
+        nargs="+",
+        metavar="LIST",
+        help="score only these queries: an hloc query list (name MODEL w h params...) or one name a line; one for "
+        "all results files or one per file. Listed queries without a result count as failures, other ground "
+        "truth is ignored (default: every pose of the ground truth, which for a COLMAP model includes the "
+        "training views)",
+    )
     parser.add_argument("--json", type=Path, metavar="OUT", help="write the summary as JSON")
     parser.add_argument("--csv", type=Path, metavar="OUT", help="write per-query errors as CSV")
     parser.add_argument(
@@ -74,31 +84,97 @@ def register(subparsers) -> None:
 
 
 def _labels(args) -> list[str]:
+    from ..errors import InvalidConfigError
+
     labels = args.names or [path.stem for path in args.results]
     if len(labels) != len(args.results):
-        raise SystemExit(f"gsff eval: {len(labels)} --names for {len(args.results)} --results files")
+        raise InvalidConfigError(f"gsff eval: {len(labels)} --names for {len(args.results)} --results files")
     if len(set(labels)) != len(labels):
-        raise SystemExit("gsff eval: two results files have the same name; label them with --names")
+        raise InvalidConfigError("gsff eval: two results files have the same name; label them with --names")
     return labels
 
 
+def _per_results(paths: list[Path] | None, option: str, count: int) -> list[Path | None]:
+    """``paths`` repeated for each of ``count`` results files (one given) or as given (one per file)."""
+    from ..errors import InvalidConfigError
+
+    if paths is None:
+        return [None] * count
+    if len(paths) not in (1, count):
+        raise InvalidConfigError(
+            f"gsff eval: give one {option} for all results files or one per file ({count}), not {len(paths)}"
+        )
+    return paths * count if len(paths) == 1 else list(paths)
+
+
+def _plot_paths(plot: Path, labels: list[str]) -> dict[str, Path]:
+    """``{label: trajectory plot}`` and ``{"": cumulative curves}`` written for ``--plot``."""
+    several = len(labels) > 1
+    paths = {label: plot.with_name(f"{plot.stem}_{label}.png") if several else plot for label in labels}
+    paths[""] = plot.with_name(f"{plot.stem}_cumulative.png")
+    return paths
+
+
+def _check_outputs(args, labels: list[str]) -> None:
+    """Every output differs from every input and can be written, before anything is read."""
+    from ..eval.output_checks import check_outputs
+
+    outputs = [(f"--{option}", getattr(args, option)) for option in ("json", "csv") if getattr(args, option)]
+    if args.plot:
+        outputs += [("--plot", path) for path in _plot_paths(args.plot, labels).values()]
+    inputs = [(f"--{option}", path) for option in ("results", "gt", "queries") for path in getattr(args, option) or []]
+    check_outputs(outputs, inputs)
+
+
+def _scored_gt(readers, gt: dict, gt_path: Path, queries_path: Path | None, gt_format: str) -> dict:
+    """The ground truth to score: the listed queries' poses (all must have one), else every pose."""
+    from .. import logger
+    from ..errors import NameMismatchError
+
+    if queries_path is None:
+        if gt_format == "colmap":
+            logger.warning(
+                "%s: scoring all %d registered images of this COLMAP model, training views included; pass "
+                "--queries LIST to score only the queries",
+                gt_path,
+                len(gt),
+            )
+        return gt
+    names = readers.read_query_names(queries_path)
+    missing = [name for name in names if name not in gt]
+    if missing:
+        raise NameMismatchError(
+            f"{queries_path}: {len(missing)} of the {len(names)} listed queries have no pose in the ground truth "
+            f"{gt_path} (e.g. {missing[0]!r}); give the ground truth of these queries"
+        )
+    return {name: gt[name] for name in names}
+
+
 def run(args) -> int:
+    from ..errors import InputFileError
     from ..eval import metrics, plots, readers, report
 
-    if len(args.gt) not in (1, len(args.results)):
-        raise SystemExit(
-            f"gsff eval: give one --gt for all results files or one per file "
-            f"({len(args.results)}), not {len(args.gt)}"
-        )
+    count = len(args.results)
+    gt_paths = _per_results(args.gt, "--gt", count)
+    query_paths = _per_results(args.queries, "--queries", count)
     labels = _labels(args)
-    gt_paths = args.gt * len(args.results) if len(args.gt) == 1 else args.gt
-    gt_cache: dict[Path, dict] = {}
-    estimates, errors, summaries = {}, {}, {}
-    for label, results_path, gt_path in zip(labels, args.results, gt_paths, strict=True):
+    _check_outputs(args, labels)
+    gt_cache: dict[Path, tuple[dict, str]] = {}
+    scored, estimates, errors, summaries = {}, {}, {}, {}
+    for label, results_path, gt_path, queries_path in zip(labels, args.results, gt_paths, query_paths, strict=True):
         if gt_path not in gt_cache:
-            gt_cache[gt_path] = readers.read_gt(gt_path, args.gt_format)
-        estimates[label] = readers.read_results(results_path)
-        errors[label] = metrics.compute_errors(gt_cache[gt_path], estimates[label], label=label)
+            gt_format = readers.detect_gt_format(gt_path) if args.gt_format == "auto" else args.gt_format
+            gt_cache[gt_path] = readers.read_gt(gt_path, gt_format), gt_format
+        gt, gt_format = gt_cache[gt_path]
+        scored[label] = _scored_gt(readers, gt, gt_path, queries_path, gt_format)
+        found = readers.read_results(results_path)
+        if not found and queries_path is None and gt_format == "colmap":
+            raise InputFileError(
+                f"{results_path}: holds no pose, and the COLMAP model {gt_path} does not tell the queries; pass "
+                "--queries LIST to score them all as not localized"
+            )
+        estimates[label] = readers.match_suffix_names(found, scored[label], results_path)
+        errors[label] = metrics.compute_errors(scored[label], estimates[label], label=label)
         summaries[label] = metrics.summarize(errors[label], args.thresholds)
 
     several = len(summaries) > 1
@@ -116,11 +192,10 @@ def run(args) -> int:
         report.write_csv(errors, args.csv)
         logger.info("wrote %s", args.csv)
     if args.plot:
-        for label, gt_path in zip(labels, gt_paths, strict=True):
-            out = args.plot.with_name(f"{args.plot.stem}_{label}.png") if several else args.plot
-            plots.plot_trajectory(gt_cache[gt_path], estimates[label], errors[label], out, title=label)
-            logger.info("wrote %s", out)
-        curves = args.plot.with_name(f"{args.plot.stem}_cumulative.png")
-        plots.plot_cumulative(errors, curves)
-        logger.info("wrote %s", curves)
+        plot_paths = _plot_paths(args.plot, labels)
+        for label in labels:
+            plots.plot_trajectory(scored[label], estimates[label], errors[label], plot_paths[label], title=label)
+            logger.info("wrote %s", plot_paths[label])
+        plots.plot_cumulative(errors, plot_paths[""])
+        logger.info("wrote %s", plot_paths[""])
     return 0

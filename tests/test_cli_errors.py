@@ -1,0 +1,116 @@
+"""``gsff`` ends every user mistake in one line and exit code 2, Ctrl-C in one line and 130; bugs keep a traceback.
+
+End to end through the installed ``gsff`` command in a subprocess, and through ``main`` with a subcommand that
+raises.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gsff_plugin import logger
+from gsff_plugin.cli import eval as eval_command
+from gsff_plugin.cli import main
+from gsff_plugin.errors import InputFileError
+
+GSFF = str(Path(sys.executable).with_name("gsff"))
+SIGINT_AFTER_S = 1.0
+"""Seconds between the first log line of the subcommand (its work has begun) and the SIGINT."""
+
+
+def gsff(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([GSFF, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+def error_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if "gsff ERROR]" in line]
+
+
+def test_user_mistakes_end_in_one_line_and_exit_code_2(tmp_path):
+    (tmp_path / "results.bin").write_bytes(bytes(range(128, 256)) * 8)
+    (tmp_path / "gt_test.txt").write_text("a.png 1 0 0 0 0 0 0 525\n")
+    (tmp_path / "results.txt").write_text("a.png 1 0 0 0 0 0 0\n")  # fine, but --json is a folder
+    (tmp_path / "folder").mkdir()
+    cases = [
+        (["--results", "results.bin"], "results.bin: not a text file"),
+        (["--results", "results.txt", "--json", "folder"], "--json folder: is a folder"),
+    ]
+    for args, message in cases:
+        done = gsff("eval", "--gt", "gt_test.txt", *args, cwd=tmp_path)
+        assert done.returncode == 2, done.stderr
+        assert len(done.stderr.splitlines()) == 1 and message in done.stderr, done.stderr
+
+
+def raising(error: BaseException):
+    def run(args) -> int:
+        raise error
+
+    return run
+
+
+@pytest.mark.parametrize(
+    ("error", "code", "message"),
+    [
+        (InputFileError("x.txt: bad line; fix it"), 2, "x.txt: bad line; fix it"),
+        (PermissionError(13, "Permission denied", "out/report.json"), 2, "Permission denied: 'out/report.json'"),
+        (KeyboardInterrupt(), 130, "interrupted"),
+    ],
+)
+def test_main_turns_user_errors_and_ctrl_c_into_one_line(monkeypatch, caplog, error, code, message):
+    monkeypatch.setattr(logger, "propagate", True)
+    monkeypatch.setattr(eval_command, "run", raising(error))
+    assert main(["eval", "--results", "r.txt", "--gt", "g.txt"]) == code
+    errors = {record.getMessage() for record in caplog.records if record.levelname == "ERROR"}
+    assert len(errors) == 1 and message in errors.pop()
+    with pytest.raises(type(error)):  # --debug shows the traceback
+        main(["--debug", "eval", "--results", "r.txt", "--gt", "g.txt"])
+
+
+@pytest.mark.parametrize("error", [ValueError("a bug"), OSError("no path named"), RuntimeError("a bug")])
+def test_bugs_keep_their_traceback(monkeypatch, error):
+    monkeypatch.setattr(eval_command, "run", raising(error))
+    with pytest.raises(type(error)):
+        main(["eval", "--results", "r.txt", "--gt", "g.txt"])
+
+
+def interrupt(args: list[str], cwd: Path) -> tuple[int, str]:
+    """Run ``gsff ARGS``, send SIGINT once its first log line is out (its work has begun); (exit code, stderr)."""
+    process = subprocess.Popen([GSFF, *args], cwd=cwd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    first = process.stderr.readline()
+    assert "gsff INFO]" in first, first
+    time.sleep(SIGINT_AFTER_S)
+    assert process.poll() is None, "the command ended before the SIGINT"
+    process.send_signal(signal.SIGINT)
+    rest = process.stderr.read()
+    return process.wait(timeout=120), first + rest
+
+
+def assert_interrupted(code: int, stderr: str, folder: Path, before: set[str]) -> None:
+    assert code == 130, stderr
+    assert "Traceback" not in stderr and error_lines(stderr)[-1].endswith("] interrupted"), stderr
+    assert len(error_lines(stderr)) == 1, stderr
+    assert set(os.listdir(folder)) == before  # no output folder, no hidden temporary
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_synth_prints_one_line_exits_130_and_leaves_nothing(tmp_path):
+    code, stderr = interrupt(["synth", "--out", "scene", "--preset", "tiny"], tmp_path)
+    assert_interrupted(code, stderr, tmp_path, set())
+
+
+@pytest.mark.slow
+def test_ctrl_c_during_build_prints_one_line_exits_130_and_leaves_nothing(tmp_path):
+    from gsff_plugin.adapters.synthetic_io import write_scene
+
+    from gsff_plugin.synthetic import make_scene
+
+    write_scene(make_scene("tiny", 0, num_train=4, num_query=1), tmp_path / "scene")
+    args = ["build", "--colmap", "scene/sparse", "--images", "scene/images", "--gaussians", "scene/gaussians.ply",
+            "--out", "map", "--device", "cpu"]  # fmt: skip
+    code, stderr = interrupt(args, tmp_path)
+    assert_interrupted(code, stderr, tmp_path, {"scene"})
