@@ -19,7 +19,7 @@ from gsff_plugin.eval import cambridge, metrics, pipeline_common, readers, seven
 from shared_data import DATA
 
 from gsff_plugin.cli import main
-from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.errors import InputFileError, InvalidConfigError, NameMismatchError, UnsupportedCameraError
 
 STAIRS_SAMPLE = DATA / "real" / "7scenes_stairs_sample"
 DSLAM_PGT = DATA / "pgt_7scenes" / "pgt" / "dslam" / "7scenes"
@@ -446,6 +446,32 @@ def test_cambridge_run_reuses_an_existing_map(tmp_path, monkeypatch):
     assert again["median_t_cm"] == pytest.approx(20.0)
     cambridge.run(tmp_path, gaussians, tmp_path / "out", overwrite=True)
     assert len(fake.builds) == 2
+
+
+def test_dataset_outputs_that_replace_inputs_or_cannot_be_written_are_refused_before_work(tmp_path, monkeypatch):
+    """Checked before any scene is prepared or built: the outputs folder is no input folder (hloc's model_train
+    would be replaced by the rescaled one), and the dataset reports can be written."""
+    make_cambridge(tmp_path)
+    gaussians = tmp_path / "shop.ply"
+    gaussians.write_text("stand-in")
+    fake = FakePipeline({"ShopFacade": {}}, {"ShopFacade": {}})
+    fake.install(monkeypatch)
+    gt_dir = tmp_path / cambridge.HLOC_GT_DIR
+    model_train = {path: path.read_bytes() for path in (gt_dir / "ShopFacade" / "model_train").iterdir()}
+    with pytest.raises(InvalidConfigError, match=f"outputs {gt_dir} is the input gt_dir"):
+        cambridge.run(tmp_path, gaussians, gt_dir)
+    assert {path: path.read_bytes() for path in (gt_dir / "ShopFacade" / "model_train").iterdir()} == model_train
+    with pytest.raises(InvalidConfigError, match="is the input dataset"):
+        cambridge.run(tmp_path, gaussians, tmp_path / "ShopFacade" / "..")
+    (tmp_path / "out" / "benchmark.json").mkdir(parents=True)
+    with pytest.raises(InvalidConfigError, match=r"benchmark.json: is a folder"):
+        cambridge.run(tmp_path, gaussians, tmp_path / "out")
+    assert sorted(path.name for path in (tmp_path / "out").iterdir()) == ["benchmark.json"]  # nothing prepared
+    make_sevenscenes(tmp_path)
+    (tmp_path / "file").write_text("a regular file")
+    with pytest.raises(InvalidConfigError, match="file is a file, not a folder"):
+        sevenscenes.run(tmp_path, tmp_path / "pgt", gaussians, tmp_path / "file" / "outputs", train_poses="dslam")
+    assert fake.builds == [] and fake.localizations == []
 
 
 def test_one_gaussians_path_for_several_scenes_is_refused(tmp_path):
