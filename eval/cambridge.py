@@ -33,7 +33,6 @@ from .pipeline_common import (
     PreparedScene,
     check_outputs_folder,
     image_size,
-    read_name_list,
     require_images,
     run_scenes,
     scaled_camera,
@@ -111,7 +110,7 @@ def prepare_scene(
     if not scene_dir.is_dir():
         raise InputFileError(f"{scene_dir}: no such scene folder (Cambridge Landmarks layout: <root>/<Scene>/seqN/)")
     hloc_dir = hloc_gt_dir(dataset_root, gt_dir, scene)
-    names = read_name_list(hloc_dir / "list_query.txt")
+    names = readers.read_query_names(hloc_dir / "list_query.txt")
     model_dir, queries_path = out_dir / MODEL_DIR, out_dir / QUERY_LIST
     num_train = write_training_model(hloc_dir / "model_train", scene_dir, model_dir)
     write_query_list(queries_path, query_cameras(hloc_dir / "empty_all", names, scene_dir))

@@ -89,21 +89,6 @@ def scaled_camera(camera: pycolmap.Camera, width: int, height: int, where: str =
     return scaled
 
 
-def read_name_list(path: str | Path) -> list[str]:
-    """Image names, one a line (hloc's ``list_query.txt``; blank lines and ``#`` comments skipped), unique."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"{path}: no such file; give the list of query image names (one a line)")
-    names = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
-    names = [name for name in names if name and not name.startswith("#")]
-    if not names:
-        raise InputFileError(f"{path}: holds no image names")
-    if len(set(names)) != len(names):
-        twice = sorted({name for name in names if names.count(name) > 1})
-        raise InputFileError(f"{path}: names listed twice: {twice[:5]}; keep one line per image")
-    return names
-
-
 def missing_images(images_dir: Path, names: Iterable[str]) -> list[str]:
     """The names with no file under ``images_dir``."""
     return [name for name in names if not (images_dir / name).is_file()]

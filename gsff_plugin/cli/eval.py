@@ -22,8 +22,9 @@ def register(subparsers) -> None:
         "eval",
         help="score localization results against ground truth",
         description="Median errors and recall of hloc-format results (name qw qx qy qz tx ty tz, "
-        "world-to-camera) against ground truth. Several results files (one per scene) give a per-scene table "
-        "and the average row.",
+        "world-to-camera; numeric columns after the pose, as DSAC* and ACE write, are ignored) against ground "
+        "truth. A result named by the end of one ground-truth name (hloc's base names) is matched to it. Several "
+        "results files (one per scene) give a per-scene table and the average row.",
     )
     parser.add_argument(
         "--results",
