@@ -127,19 +127,11 @@ def _check_outputs(args, labels: list[str]) -> None:
     check_outputs(outputs, inputs)
 
 
-def _scored_gt(readers, gt: dict, gt_path: Path, queries_path: Path | None, gt_format: str) -> dict:
+def _scored_gt(readers, gt: dict, gt_path: Path, queries_path: Path | None) -> dict:
     """The ground truth to score: the listed queries' poses (all must have one), else every pose."""
-    from .. import logger
     from ..errors import NameMismatchError
 
     if queries_path is None:
-        if gt_format == "colmap":
-            logger.warning(
-                "%s: scoring all %d registered images of this COLMAP model, training views included; pass "
-                "--queries LIST to score only the queries",
-                gt_path,
-                len(gt),
-            )
         return gt
     names = readers.read_query_names(queries_path)
     missing = [name for name in names if name not in gt]
@@ -161,19 +153,29 @@ def run(args) -> int:
     labels = _labels(args)
     _check_outputs(args, labels)
     gt_cache: dict[Path, tuple[dict, str]] = {}
+    warned: set[Path] = set()  # COLMAP models scored whole, warned about once
     scored, estimates, errors, summaries = {}, {}, {}, {}
     for label, results_path, gt_path, queries_path in zip(labels, args.results, gt_paths, query_paths, strict=True):
         if gt_path not in gt_cache:
             gt_format = readers.detect_gt_format(gt_path) if args.gt_format == "auto" else args.gt_format
             gt_cache[gt_path] = readers.read_gt(gt_path, gt_format), gt_format
         gt, gt_format = gt_cache[gt_path]
-        scored[label] = _scored_gt(readers, gt, gt_path, queries_path, gt_format)
         found = readers.read_results(results_path)
-        if not found and queries_path is None and gt_format == "colmap":
-            raise InputFileError(
-                f"{results_path}: holds no pose, and the COLMAP model {gt_path} does not tell the queries; pass "
-                "--queries LIST to score them all as not localized"
-            )
+        if queries_path is None and gt_format == "colmap":
+            if not found:
+                raise InputFileError(
+                    f"{results_path}: holds no pose, and the COLMAP model {gt_path} does not tell the queries; "
+                    "pass --queries LIST to score them all as not localized"
+                )
+            if gt_path not in warned:
+                logger.warning(
+                    "%s: scoring all %d registered images of this COLMAP model, training views included; pass "
+                    "--queries LIST to score only the queries",
+                    gt_path,
+                    len(gt),
+                )
+                warned.add(gt_path)
+        scored[label] = _scored_gt(readers, gt, gt_path, queries_path)
         estimates[label] = readers.match_suffix_names(found, scored[label], results_path)
         errors[label] = metrics.compute_errors(scored[label], estimates[label], label=label)
         summaries[label] = metrics.summarize(errors[label], args.thresholds)
