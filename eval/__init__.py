@@ -1,10 +1,12 @@
 """Scoring against ground truth (``gsff_plugin.eval``), the way hloc's Cambridge / 7Scenes pipelines score.
 
 - ``readers``: results files and ground truth (COLMAP model, 7Scenes pGT, Cambridge ``dataset_*.txt``), all as
-  ``{image name: (4,4) cam_from_world}``; ``read_gt(path, "auto")`` recognises the kind.
+  ``{image name: (4,4) cam_from_world}``; ``read_gt(path, "auto")`` recognises the kind; query lists as names;
+  result names matched to the ground-truth names they end (hloc's base names).
 - ``metrics``: per-query errors (``compute_errors``), medians and recall (``summarize``), scene averages.
 - ``report``: JSON, per-query CSV and markdown tables in the paper's format.
 - ``plots``: trajectory from above coloured by error, cumulative error curves (PNG).
+- ``output_checks``: outputs refused before any work when they would replace an input or cannot be written.
 - ``cambridge``, ``sevenscenes`` (with ``pipeline_common``): the paper's two benchmarks end to end, like hloc's
   ``pipelines/Cambridge`` and ``pipelines/7Scenes`` (``gsff cambridge``, ``gsff 7scenes``).
 """
