@@ -82,7 +82,7 @@ def interrupt(args: list[str], cwd: Path) -> tuple[int, str]:
     """Run ``gsff ARGS``, send SIGINT once its first log line is out (its work has begun); (exit code, stderr)."""
     process = subprocess.Popen([GSFF, *args], cwd=cwd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     first = process.stderr.readline()
-    assert "gsff INFO]" in first, first
+    assert " gsff " in first, first  # a log line of gsff's, not a Python warning
     time.sleep(SIGINT_AFTER_S)
     assert process.poll() is None, "the command ended before the SIGINT"
     process.send_signal(signal.SIGINT)
