@@ -10,11 +10,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gsff_plugin.adapters import read_results
+from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
-from gsff_plugin.build import build_map
-from gsff_plugin.gsff_map import GSFFMap
-from gsff_plugin.localize import localize
+from gsff_plugin.pipelines.build import build_map
+from gsff_plugin.pipelines.localize import localize
 
 pytestmark = pytest.mark.gpu
 
@@ -23,7 +23,7 @@ def test_cuda_build_gives_the_cpu_map(demo_run, gpu_device, tmp_path):
     out_dir, _ = demo_run
     scene = out_dir / "scene"
     build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map", device=str(gpu_device))
-    cpu, gpu = GSFFMap.load(out_dir / "map"), GSFFMap.load(tmp_path / "map")
+    cpu, gpu = read_map(out_dir / "map"), read_map(tmp_path / "map")
     assert gpu.config["device"] == gpu_device.type
     # The same selected Gaussians (split children: parent and position), in the same order.
     assert len(cpu) > 1000

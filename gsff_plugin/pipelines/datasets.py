@@ -29,8 +29,9 @@ from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.images import image_size
 from gsff_plugin.adapters.map_io import read_map
-from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.errors import InputFileError, InvalidConfigError, NameMismatchError, UnsupportedCameraError
 from gsff_plugin.eval import metrics, report
+from gsff_plugin.eval.output_checks import check_outputs
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import localize
 
@@ -39,6 +40,7 @@ QUERY_LIST = "query_list_with_intrinsics.txt"
 MAP_DIR = "map"
 RESULTS_FILE = "results.txt"
 REPORT_STEM = "benchmark"
+REPORT_SUFFIXES = (".md", ".json", "_errors.csv")
 METHOD_LABELS = {"split": "SplitGS-Loc", "plug": "PlugGS-Loc"}
 
 
@@ -79,21 +81,6 @@ def scaled_camera(camera: pycolmap.Camera, width: int, height: int, where: str =
     if (width, height) != (camera.width, camera.height):
         scaled.rescale(width, height)
     return scaled
-
-
-def read_name_list(path: str | Path) -> list[str]:
-    """Image names, one a line (hloc's ``list_query.txt``; blank lines and ``#`` comments skipped), unique."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"{path}: no such file; give the list of query image names (one a line)")
-    names = [line.strip() for line in path.read_text(encoding="utf-8").splitlines()]
-    names = [name for name in names if name and not name.startswith("#")]
-    if not names:
-        raise InputFileError(f"{path}: holds no image names")
-    if len(set(names)) != len(names):
-        twice = sorted({name for name in names if names.count(name) > 1})
-        raise InputFileError(f"{path}: names listed twice: {twice[:5]}; keep one line per image")
-    return names
 
 
 def missing_images(images_dir: Path, names: Iterable[str]) -> list[str]:
@@ -333,13 +320,25 @@ def run_scenes(
         "wall_seconds": time.perf_counter() - start,
     }
     tables = benchmark_tables(dataset, label, records, average)
-    atomic_write_text(outputs / f"{REPORT_STEM}.md", tables)
-    report.write_json(result, outputs / f"{REPORT_STEM}.json")
-    report.write_csv(errors, outputs / f"{REPORT_STEM}_errors.csv")
+    markdown, json_path, csv_path = (outputs / f"{REPORT_STEM}{suffix}" for suffix in REPORT_SUFFIXES)
+    atomic_write_text(markdown, tables)
+    report.write_json(result, json_path)
+    report.write_csv(errors, csv_path)
     print(tables)
-    logger.info("wrote %s, %s and %s", *(outputs / f"{REPORT_STEM}{suffix}" for suffix in (".md", ".json",
-                                                                                            "_errors.csv")))
+    logger.info("wrote %s, %s and %s", markdown, json_path, csv_path)
     return result
+
+
+def check_outputs_folder(outputs: str | Path, inputs: Mapping[str, str | Path | None]) -> None:
+    """Before any work: ``outputs`` is none of the input folders (``{setting: path}``, None skipped), whose files
+    the per-scene outputs would replace, and the dataset reports under it can be written."""
+    outputs = Path(outputs)
+    given = [(what, Path(path)) for what, path in inputs.items() if path is not None]
+    for what, path in given:
+        if path.exists() and outputs.resolve() == path.resolve():
+            raise InvalidConfigError(f"outputs {outputs} is the input {what} {path}; give the outputs a folder of "
+                                     "their own")
+    check_outputs([("outputs", outputs / f"{REPORT_STEM}{suffix}") for suffix in REPORT_SUFFIXES], given)
 
 
 def parse_override(text: str) -> tuple[str, object]:

@@ -32,7 +32,7 @@ from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
-    read_name_list,
+    check_outputs_folder,
     require_images,
     run_scenes,
     scaled_camera,
@@ -110,7 +110,7 @@ def prepare_scene(
     if not scene_dir.is_dir():
         raise InputFileError(f"{scene_dir}: no such scene folder (Cambridge Landmarks layout: <root>/<Scene>/seqN/)")
     hloc_dir = hloc_gt_dir(dataset_root, gt_dir, scene)
-    names = read_name_list(hloc_dir / "list_query.txt")
+    names = readers.read_query_names(hloc_dir / "list_query.txt")
     model_dir, queries_path = out_dir / MODEL_DIR, out_dir / QUERY_LIST
     num_train = write_training_model(hloc_dir / "model_train", scene_dir, model_dir)
     write_query_list(queries_path, query_cameras(hloc_dir / "empty_all", names, scene_dir))
@@ -155,6 +155,7 @@ def run(
         raise InputFileError(f"unknown ground truth {gt_source!r}; use one of {', '.join(GT_SOURCES)}")
     scenes = scenes_to_run(dataset_root, scenes, SCENES)
     outputs = Path(outputs)
+    check_outputs_folder(outputs, {"dataset": dataset_root, "gt_dir": gt_dir or Path(dataset_root) / HLOC_GT_DIR})
     prepared = [prepare_scene(dataset_root, scene, outputs / scene, gt_dir, gt_source) for scene in scenes]
     return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
                       localizer_config=localizer_config, **build_overrides)

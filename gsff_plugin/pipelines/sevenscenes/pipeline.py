@@ -38,6 +38,7 @@ from ..datasets import (
     MODEL_DIR,
     QUERY_LIST,
     PreparedScene,
+    check_outputs_folder,
     require_images,
     run_scenes,
     scaled_camera,
@@ -276,6 +277,7 @@ def run(
     under ``dataset_root``; ``gaussians`` and ``train_model`` are paths with ``{scene}`` (or a mapping)."""
     scenes = scenes_to_run(dataset_root, scenes, SCENES)
     outputs = Path(outputs)
+    check_outputs_folder(outputs, {"dataset": dataset_root, "pgt": pgt_dir})
     prepared = [
         prepare_scene(dataset_root, scene, outputs / scene, pgt_dir, train_poses, train_model, train_stride)
         for scene in scenes
