@@ -108,7 +108,7 @@ def build_map(
     gaussians = load_gaussians(gaussians_path).to(device)
     points_xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
     alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None)
-    extractor = get_extractor(config.extractor, device)
+    extractor = get_extractor(config.extractor, device, config.precision)
     input_seconds = time.perf_counter() - start
 
     selection = select_map_gaussians(gaussians, views, config)

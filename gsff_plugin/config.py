@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from .errors import InvalidConfigError
-from .features import DEFAULT_EXTRACTOR
+from .features import DEFAULT_EXTRACTOR, PRECISIONS
 from .registration import SAMPLE_AT
 from .splitting import check_beta
 
@@ -38,6 +38,8 @@ class BuildConfig:
       Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
       (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
       whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
+    - ``precision``: the extractor's arithmetic, "auto" (bfloat16 for DISK on a CPU with AMX), "float32" or
+      "bfloat16" (``gsff_plugin.features``; docs/THROUGHPUT.md has the speed and the accuracy of each).
     """
 
     method: str = "split"
@@ -50,6 +52,7 @@ class BuildConfig:
     extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
     sample_at: str = "auto"
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -67,6 +70,8 @@ class BuildConfig:
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
             )
+        if self.precision not in PRECISIONS:
+            raise InvalidConfigError(f"precision = {self.precision!r} is unknown; use one of {', '.join(PRECISIONS)}")
         for name in ("extractor", "backend"):
             value = getattr(self, name)
             if not isinstance(value, str) or not value:

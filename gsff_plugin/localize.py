@@ -46,6 +46,7 @@ class LocalizerConfig:
     ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
     resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
     ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
+    ``precision``: the extractor's arithmetic (``gsff_plugin.features.PRECISIONS``; "auto": bfloat16 DISK on AMX).
     """
 
     num_keypoints: int = 2048
@@ -60,6 +61,7 @@ class LocalizerConfig:
     refine_radius: int = 2
     refine_min_score: float = 0.75
     refine_max_error: float = 2.0
+    precision: str = "auto"
 
     def __post_init__(self) -> None:
         for name, low in (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1)):
@@ -150,7 +152,7 @@ def localize_image(
     from .adapters.pose import estimate_pose
 
     config = config or LocalizerConfig()
-    extractor = get_extractor(gsff_map.extractor, device)
+    extractor = get_extractor(gsff_map.extractor, device, config.precision)
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
 
     start = time.perf_counter()
@@ -244,7 +246,8 @@ def localize(
     gsff_map = GSFFMap.load(map_dir, with_tracks=False)
     if len(gsff_map) == 0:
         raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
-    if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
+    extractor = get_extractor(gsff_map.extractor, device, config.precision)
+    if config.refine_iterations > 0 and not extractor.has_dense_descriptors:
         logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
     query_list = read_query_list(queries)
     images_dir = Path(images_dir)

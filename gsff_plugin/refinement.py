@@ -21,8 +21,14 @@ import torch
 
 NEAR_PLANE = 1e-6
 """Points with a camera-frame depth at or below this (in map units) are behind the camera and skipped."""
-CHUNK_POINTS = 4096
-"""Map points scored at once: ``CHUNK_POINTS * (2 radius + 1)^2 * D`` floats (53 MB for radius 2, D 128)."""
+TILE = 8
+"""Side (px) of the image tiles whose points are scored together: one matrix product of their descriptors with
+the ``(TILE + 2 radius)^2`` pixels their windows can reach (the tile and a ``radius`` border)."""
+POINTS_PER_ROW_BLOCK = 32
+"""A tile's points go into row blocks of this many (the last one padded with zero rows)."""
+BLOCKS_PER_STEP = 512
+"""Row blocks scored at once: ``BLOCKS_PER_STEP * (TILE + 2 radius)^2 * D`` floats of pixels (38 MB for
+radius 2, D 128) and as many ``POINTS_PER_ROW_BLOCK``-row score blocks (19 MB)."""
 
 
 @dataclass(frozen=True)
@@ -81,38 +87,86 @@ def refine_correspondences(
         & (corner[:, 1] >= radius) & (corner[:, 1] < height - radius)
     )[0]
     point_ids, corner = in_front[inside], corner[inside]
-    side = 2 * radius + 1
-    offsets = torch.arange(-radius, radius + 1, device=dense.device)
-    window = (offsets[:, None] * width + offsets[None, :]).reshape(-1)  # row-major (dy, dx)
-    flat_dense = dense.reshape(height * width, dim)
     corner_t = torch.from_numpy(corner).to(dense.device)
     ids_t = torch.from_numpy(point_ids).to(dense.device)
     kept_points, kept_ids, kept_scores = [], [], []
-    for start in range(0, len(point_ids), CHUNK_POINTS):
-        stop = start + CHUNK_POINTS
-        centre_index = corner_t[start:stop, 1] * width + corner_t[start:stop, 0]
-        gathered = flat_dense.index_select(0, (centre_index[:, None] + window).reshape(-1)).view(-1, side * side, dim)
-        descriptors = map_descriptors[ids_t[start:stop]].to(dense.dtype)
-        scores = torch.bmm(gathered, descriptors[:, :, None])[:, :, 0]
-        best_score, best = scores.max(dim=1)
-        best_y, best_x = best // side, best % side
-        keep = (best_score > min_score) & (best_y > 0) & (best_y < side - 1) & (best_x > 0) & (best_x < side - 1)
-        if not bool(keep.any()):
-            continue
-        grid = scores[keep].view(-1, side, side)
-        rows = torch.arange(len(grid), device=dense.device)
-        by, bx = best_y[keep], best_x[keep]
-        centre = grid[rows, by, bx]
-        dx = _parabola_offset(grid[rows, by, bx - 1], centre, grid[rows, by, bx + 1])
-        dy = _parabola_offset(grid[rows, by - 1, bx], centre, grid[rows, by + 1, bx])
-        base = corner_t[start:stop][keep] - radius + 0.5
-        kept_points.append(torch.stack([base[:, 0] + bx + dx, base[:, 1] + by + dy], dim=1).double().cpu())
-        kept_ids.append(ids_t[start:stop][keep].cpu())
-        kept_scores.append(best_score[keep].float().cpu())
+    for rows, scores in _window_scores(dense, map_descriptors, ids_t, corner_t, radius):
+        points, ids, best_scores = _best_in_windows(scores, corner_t[rows], ids_t[rows], radius, min_score)
+        kept_points.append(points.double().cpu())
+        kept_ids.append(ids.cpu())
+        kept_scores.append(best_scores.float().cpu())
     if not kept_ids:
         return RefinedMatches(np.zeros((0, 2)), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32))
+    order = torch.argsort(torch.cat(kept_ids))
     return RefinedMatches(
-        points2d=torch.cat(kept_points).numpy(),
-        map_idx=torch.cat(kept_ids).numpy().astype(np.int64),
-        scores=torch.cat(kept_scores).numpy(),
+        points2d=torch.cat(kept_points)[order].numpy(),
+        map_idx=torch.cat(kept_ids)[order].numpy().astype(np.int64),
+        scores=torch.cat(kept_scores)[order].numpy(),
     )
+
+
+def _window_scores(dense: torch.Tensor, map_descriptors: torch.Tensor, point_ids: torch.Tensor,
+                   corner: torch.Tensor, radius: int):
+    """Yields ``(rows, scores)``: ``rows`` indexes ``point_ids (P,)`` / ``corner (P, 2)`` (x, y pixel of each
+    projection, its window inside the image), ``scores (len(rows), (2 radius + 1)^2)`` the cosines of those
+    points' descriptors with the pixels of their windows, row-major (dy, dx).
+
+    The points are grouped by the ``TILE``-pixel image tile holding their pixel; each group's descriptors are
+    multiplied with the block of pixels its windows can reach (the tile and a ``radius`` border, moved inside
+    the image at its edges), and each point's window is read off its row of the product."""
+    height, width, dim = dense.shape
+    if len(corner) == 0:
+        return
+    block_w, block_h = min(TILE + 2 * radius, width), min(TILE + 2 * radius, height)
+    tiles_x = -(-width // TILE)
+    tile = (corner[:, 1] // TILE) * tiles_x + corner[:, 0] // TILE
+    order = torch.argsort(tile, stable=True)
+    tile = tile[order]
+    index = torch.arange(len(order), device=dense.device)
+    run_start = torch.ones_like(tile, dtype=torch.bool)
+    run_start[1:] = tile[1:] != tile[:-1]
+    rank = index - torch.cummax(torch.where(run_start, index, 0), dim=0).values
+    block_start = rank % POINTS_PER_ROW_BLOCK == 0
+    block_of = torch.cumsum(block_start, dim=0) - 1
+    slot = rank % POINTS_PER_ROW_BLOCK
+    first_point = torch.nonzero(block_start)[:, 0].tolist() + [len(order)]
+    block_tile = tile[block_start]
+    origin_x = (block_tile % tiles_x * TILE - radius).clamp(0, width - block_w)
+    origin_y = (block_tile // tiles_x * TILE - radius).clamp(0, height - block_h)
+    block_y, block_x = torch.meshgrid(torch.arange(block_h, device=dense.device),
+                                      torch.arange(block_w, device=dense.device), indexing="ij")
+    block_pixels = (block_y * width + block_x).reshape(-1)
+    offsets = torch.arange(-radius, radius + 1, device=dense.device)
+    window = (offsets[:, None] * block_w + offsets[None, :]).reshape(-1)  # row-major (dy, dx)
+    flat_dense = dense.reshape(height * width, dim)
+    for start in range(0, len(first_point) - 1, BLOCKS_PER_STEP):
+        stop = min(start + BLOCKS_PER_STEP, len(first_point) - 1)
+        rows = order[first_point[start]:first_point[stop]]
+        pixels = (origin_y[start:stop, None] * width + origin_x[start:stop, None] + block_pixels).reshape(-1)
+        pixels = flat_dense.index_select(0, pixels).view(stop - start, block_h * block_w, dim)
+        blocks = block_of[first_point[start]:first_point[stop]] - start
+        slots = slot[first_point[start]:first_point[stop]]
+        descriptors = torch.zeros(stop - start, POINTS_PER_ROW_BLOCK, dim, device=dense.device, dtype=dense.dtype)
+        descriptors[blocks, slots] = map_descriptors[point_ids[rows]].to(dense.dtype)
+        products = torch.bmm(descriptors, pixels.transpose(1, 2)).view(-1, block_h * block_w)
+        centre = (corner[rows, 1] - origin_y[start + blocks]) * block_w + corner[rows, 0] - origin_x[start + blocks]
+        product_rows = blocks * POINTS_PER_ROW_BLOCK + slots
+        yield rows, products[product_rows[:, None], centre[:, None] + window]
+
+
+def _best_in_windows(scores: torch.Tensor, corner: torch.Tensor, ids: torch.Tensor, radius: int,
+                     min_score: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The kept points of windows ``scores (P, side^2)`` around pixels ``corner (P, 2)``: their refined COLMAP
+    pixels ``(K, 2)``, ids ``(K,)`` and best cosines ``(K,)`` (the module docstring's rule)."""
+    side = 2 * radius + 1
+    best_score, best = scores.max(dim=1)
+    best_y, best_x = best // side, best % side
+    keep = (best_score > min_score) & (best_y > 0) & (best_y < side - 1) & (best_x > 0) & (best_x < side - 1)
+    grid = scores[keep].view(-1, side, side)
+    rows = torch.arange(len(grid), device=scores.device)
+    by, bx = best_y[keep], best_x[keep]
+    centre = grid[rows, by, bx]
+    dx = _parabola_offset(grid[rows, by, bx - 1], centre, grid[rows, by, bx + 1])
+    dy = _parabola_offset(grid[rows, by - 1, bx], centre, grid[rows, by + 1, bx])
+    base = corner[keep] - radius + 0.5
+    return torch.stack([base[:, 0] + bx + dx, base[:, 1] + by + dy], dim=1), ids[keep], best_score[keep]

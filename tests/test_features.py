@@ -9,10 +9,17 @@ import pycolmap
 import pytest
 import torch
 import torch.nn.functional as F
+from shared_data import LUND, needs_lund
 
 from gsff_plugin import features
 from gsff_plugin.errors import ExtractorError
-from gsff_plugin.features import DEFAULT_EXTRACTOR, available_extractors, get_extractor, register_extractor
+from gsff_plugin.features import (
+    DEFAULT_EXTRACTOR,
+    available_extractors,
+    fast_bfloat16_cpu,
+    get_extractor,
+    register_extractor,
+)
 from gsff_plugin.matching import match_descriptors
 
 SNOWMIKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "snowmiku_colmap"
@@ -22,8 +29,9 @@ SIZE = (320, 240)
 SHIPPED = ["aliked-n16", "aliked-n32", "aliked-t16", "disk"]
 
 
-def load_image(name: str) -> torch.Tensor:
-    """(3, 240, 320) float RGB in [0, 1] of a snowmiku photo (640x480 on disk), area-downsized."""
+def load_image(name: str | Path) -> torch.Tensor:
+    """(3, 240, 320) float RGB in [0, 1] of a snowmiku photo (640x480 on disk; or of the photo at a path),
+    area-downsized."""
     bgr = cv2.imread(str(SNOWMIKU / "images" / name))
     rgb = cv2.resize(bgr, SIZE, interpolation=cv2.INTER_AREA)[:, :, ::-1]
     return torch.from_numpy(rgb.copy()).permute(2, 0, 1).float() / 255.0
@@ -187,7 +195,44 @@ def test_mutual_matches_of_a_real_pair_agree_with_the_known_poses(name):
 @pytest.mark.parametrize("name", ["aliked-n16", "disk"])
 def test_cuda_descriptors_agree_with_the_cpu_ones(name):
     image = load_image(PAIR[0])
-    cpu = get_extractor(name, "cpu").detect(image, num_keypoints=256)
+    cpu = get_extractor(name, "cpu", "float32").detect(image, num_keypoints=256)
     cuda = get_extractor(name, "cuda").describe(image.cuda(), cpu.points.cuda())
     assert cuda.is_cuda
     torch.testing.assert_close(cuda.cpu(), cpu.descriptors, atol=2e-3, rtol=0)
+
+
+def test_precision_auto_is_bfloat16_for_disk_on_an_amx_cpu_only():
+    """"auto" follows the CPU probe for DISK; ALIKED (float32 only) stays float32 and refuses bfloat16."""
+    assert get_extractor("disk", "cpu", "auto").precision == ("bfloat16" if fast_bfloat16_cpu() else "float32")
+    assert get_extractor("disk", "cpu", "float32").precision == "float32"
+    assert get_extractor("aliked-t16", "cpu", "auto").precision == "float32"
+    with pytest.raises(ExtractorError, match="float32 only"):
+        get_extractor("aliked-t16", "cpu", "bfloat16")
+    with pytest.raises(ExtractorError, match="unknown"):
+        get_extractor("disk", "cpu", "half")
+
+
+BFLOAT16_PHOTOS = [SNOWMIKU / "images" / PAIR[0], SNOWMIKU / "images" / "20240212_004005.jpg",
+                   LUND / "images" / "DSC_0001.JPG"]
+KEYPOINTS_KEPT = 0.95
+"""Share of float32's keypoint pixels that bfloat16 DISK finds too (measured 0.976..0.991 at 640x480, 2048
+keypoints, on these photos; the rest are near-ties of the heatmap's NMS)."""
+
+
+@needs_snowmiku
+@needs_lund
+@pytest.mark.skipif(not fast_bfloat16_cpu(), reason="bfloat16 DISK is checked on CPUs with AMX")
+@pytest.mark.parametrize("photo", BFLOAT16_PHOTOS, ids=lambda path: path.name)
+def test_bfloat16_disk_keeps_the_descriptors_and_keypoints_of_float32(photo):
+    """bfloat16 DISK against float32 DISK on real photos: the dense descriptor's cosine is above 0.99 at 99 % of
+    the pixels (with the first convolution in bfloat16 too, only about 90 % are) and ``KEYPOINTS_KEPT`` of the
+    keypoints are at the same pixels."""
+    image = load_image(photo)
+    reference = get_extractor("disk", "cpu", "float32").detect(image, num_keypoints=1024, with_dense=True)
+    fast = get_extractor("disk", "cpu", "bfloat16").detect(image, num_keypoints=1024, with_dense=True)
+    assert fast.dense.dtype == torch.float32 and fast.dense.is_contiguous()
+    cosine = (fast.dense * reference.dense).sum(dim=-1)
+    assert float((cosine > 0.99).float().mean()) >= 0.99
+    found = {tuple(point) for point in fast.points.tolist()}
+    kept = sum(tuple(point) in found for point in reference.points.tolist()) / len(reference)
+    assert kept >= KEYPOINTS_KEPT

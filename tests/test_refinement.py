@@ -87,3 +87,57 @@ def test_bad_arguments_are_clear_errors():
         refine_correspondences(dense, np.zeros((1, 3)), torch.eye(4)[:1], small, np.eye(4))
     with pytest.raises(ValueError, match="descriptors"):
         refine_correspondences(dense, np.zeros((2, 3)), torch.eye(4)[:1], camera(), np.eye(4))
+
+
+def window_oracle(dense, xyz, descriptors, cam, pose, radius, min_score):
+    """Point by point in float64: each window's cosines, its best pixel, the keep rule and the parabola."""
+    dense, descriptors = dense.double().numpy(), descriptors.double().numpy()
+    height, width = dense.shape[:2]
+    pixels, in_front = project_points(xyz, cam, pose)
+    found = {}
+    for (px, py), index in zip(pixels, in_front, strict=True):
+        cx, cy = int(np.floor(px)), int(np.floor(py))
+        if not (radius <= cx < width - radius and radius <= cy < height - radius):
+            continue
+        window = dense[cy - radius:cy + radius + 1, cx - radius:cx + radius + 1] @ descriptors[index]
+        by, bx = np.unravel_index(np.argmax(window), window.shape)
+        if window[by, bx] <= min_score or not (0 < by < 2 * radius and 0 < bx < 2 * radius):
+            continue
+
+        def offset(left, centre, right):
+            return np.clip(0.5 * (left - right) / min(left - 2 * centre + right, -1e-6), -0.5, 0.5)
+
+        dx = offset(window[by, bx - 1], window[by, bx], window[by, bx + 1])
+        dy = offset(window[by - 1, bx], window[by, bx], window[by + 1, bx])
+        found[int(index)] = (cx - radius + 0.5 + bx + dx, cy - radius + 0.5 + by + dy, window[by, bx])
+    return found
+
+
+@pytest.mark.parametrize(("size", "radius", "blocks_per_step"), [((64, 48), 2, 512), ((61, 45), 2, 7),
+                                                                ((61, 45), 3, 512)])
+def test_tile_products_give_the_windows_of_a_per_point_oracle(monkeypatch, size, radius, blocks_per_step):
+    """Thousands of points (several row blocks per tile, tiles cut by the image's edge, steps of a few blocks)
+    on a smooth random descriptor map: the same points, pixels and scores as the per-point float64 oracle."""
+    from gsff_plugin import refinement
+
+    monkeypatch.setattr(refinement, "BLOCKS_PER_STEP", blocks_per_step)
+    width, height = size
+    rng = np.random.default_rng(3)
+    noise = torch.from_numpy(rng.standard_normal((1, 16, height + 2, width + 2))).float()
+    dense = torch.nn.functional.avg_pool2d(noise, 3, stride=1)[0].permute(1, 2, 0)
+    dense = torch.nn.functional.normalize(dense, dim=-1).contiguous()
+    count = 3000
+    pixels = rng.uniform([0, 0], [width, height], size=(count, 2))
+    near = np.clip(np.floor(pixels + rng.integers(-1, 2, size=(count, 2))), 0, [width - 1, height - 1]).astype(int)
+    descriptors = dense[near[:, 1], near[:, 0]] + 0.3 * torch.from_numpy(rng.standard_normal((count, 16))).float()
+    descriptors = torch.nn.functional.normalize(descriptors, dim=1)
+    depth = rng.uniform(2.0, 5.0, count)
+    cam = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height, params=[FOCAL, width / 2, height / 2])
+    xyz = np.column_stack([(pixels - [width / 2, height / 2]) / FOCAL * depth[:, None], depth])
+    refined = refine_correspondences(dense, xyz, descriptors, cam, np.eye(4), radius=radius, min_score=0.75)
+    expected = window_oracle(dense, xyz, descriptors, cam, np.eye(4), radius, min_score=0.75)
+    assert len(expected) > 500
+    assert refined.map_idx.tolist() == sorted(expected)
+    oracle = np.array([expected[index] for index in refined.map_idx])
+    np.testing.assert_allclose(refined.points2d, oracle[:, :2], atol=1e-4)
+    np.testing.assert_allclose(refined.scores, oracle[:, 2], atol=1e-5)

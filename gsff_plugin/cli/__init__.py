@@ -14,6 +14,7 @@ import sys
 
 from .. import __version__, logger
 from ..errors import GSFFError
+from ..threads import apply_thread_policy
 
 SUBCOMMAND_MODULES = [
     "demo",
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.quiet:
         logger.setLevel(logging.WARNING)
+    apply_thread_policy()
     try:
         return int(args.func(args) or 0)
     except GSFFError as error:

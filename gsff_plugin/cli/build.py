@@ -28,6 +28,8 @@ def register(subparsers) -> None:
     parser.add_argument("--sample-at", choices=["auto", "centre", "argmax"],
                         help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
                              "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
+    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
+                        help="extractor arithmetic (auto: bfloat16 for DISK on a CPU with AMX, else float32)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
     parser.set_defaults(func=run)
 
@@ -39,5 +41,6 @@ def run(args) -> int:
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
         anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
+        precision=args.precision,
     )
     return 0

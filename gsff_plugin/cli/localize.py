@@ -24,6 +24,8 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, help="RANSAC seed (default 0)")
     parser.add_argument("--refine-iterations", type=int,
                         help="rounds of dense refinement after the first pose (default 2; 0 = none; needs DISK)")
+    parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
+                        help="extractor arithmetic (auto: bfloat16 for DISK on a CPU with AMX, else float32)")
     parser.set_defaults(func=run)
 
 
@@ -33,6 +35,7 @@ def run(args) -> int:
     config = LocalizerConfig.preset(
         args.preset, num_keypoints=args.num_keypoints, match_threshold=args.match_threshold, mutual=args.mutual,
         ransac_max_error=args.ransac_max_error, seed=args.seed, refine_iterations=args.refine_iterations,
+        precision=args.precision,
     )
     results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
     return 0 if any(r.success for r in results) else 1

@@ -19,6 +19,17 @@ from ..errors import ExtractorError
 
 MIN_IMAGE_SIZE = 16
 """Smallest image side (pixels) an extractor accepts."""
+PRECISIONS = ("auto", "float32", "bfloat16")
+"""Arithmetic of an extractor's network: "auto" is "bfloat16" where the extractor offers it and the device is a
+CPU with AMX tiles (``fast_bfloat16_cpu``), else "float32". Outputs are float32 either way."""
+
+
+def fast_bfloat16_cpu() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware: AMX tiles (Intel Xeon 4th generation and later),
+    as torch's own CPU probe reports them (``torch.cpu._is_amx_tile_supported``; False where torch lacks it).
+    AVX512-BF16 alone is not counted: its speed-up was not measured."""
+    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
+    return bool(probe()) if probe is not None else False
 
 
 @dataclass(frozen=True)
@@ -45,15 +56,32 @@ class Extractor(ABC):
     """A local-feature network wrapped for the map builder (``describe``) and the localizer (``detect``).
 
     Subclasses set ``name`` (the registry name) and ``dim`` (descriptor length) and implement the two methods;
-    ``has_dense_descriptors`` says whether ``detect(..., with_dense=True)`` fills ``Keypoints.dense``.
+    ``has_dense_descriptors`` says whether ``detect(..., with_dense=True)`` fills ``Keypoints.dense``;
+    ``precisions`` lists the arithmetics the subclass runs (``PRECISIONS`` but "auto"); ``precision`` is the one
+    chosen for this instance.
     """
 
     name: str
     dim: int
     has_dense_descriptors: bool = False
+    precisions: tuple[str, ...] = ("float32",)
 
-    def __init__(self, device: torch.device) -> None:
+    def __init__(self, device: torch.device, precision: str = "auto") -> None:
         self.device = torch.device(device)
+        self.precision = self._resolve_precision(precision)
+
+    def _resolve_precision(self, precision: str) -> str:
+        if precision not in PRECISIONS:
+            raise ExtractorError(f"precision {precision!r} is unknown; use one of {', '.join(PRECISIONS)}")
+        if precision == "auto":
+            fast = self.device.type == "cpu" and fast_bfloat16_cpu()
+            return "bfloat16" if fast and "bfloat16" in self.precisions else "float32"
+        if precision not in self.precisions:
+            raise ExtractorError(
+                f"extractor {self.name!r} runs in {', '.join(self.precisions)} only, not {precision}; "
+                "use precision float32 (or auto)"
+            )
+        return precision
 
     @abstractmethod
     def describe(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -68,7 +96,8 @@ class Extractor(ABC):
         ``with_dense`` also the dense descriptor map, where the network makes one (``has_dense_descriptors``)."""
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r})"
+        return (f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r}, "
+                f"precision={self.precision!r})")
 
     def _batch(self, image: torch.Tensor) -> torch.Tensor:
         """``(1, 3, H, W)`` float32 on the extractor's device, after checking shape and size."""
