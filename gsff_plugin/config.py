@@ -38,8 +38,9 @@ class BuildConfig:
       Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
       (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
       whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
-    - ``precision``: the extractor's arithmetic, "auto" (bfloat16 for DISK on a CPU with AMX), "float32" or
-      "bfloat16" (``gsff_plugin.features``; docs/THROUGHPUT.md has the speed and the accuracy of each).
+    - ``precision``: the extractor's arithmetic, "float32" (the default), "bfloat16" or "auto" (bfloat16 for
+      DISK on a CPU with AMX); bfloat16 is about 2x faster but its snowmiku error was 10 % above float32's
+      (docs/THROUGHPUT.md), so it is opt-in.
     """
 
     method: str = "split"
@@ -52,7 +53,7 @@ class BuildConfig:
     extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
     sample_at: str = "auto"
-    precision: str = "auto"
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:

@@ -46,7 +46,7 @@ class LocalizerConfig:
     ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
     resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
     ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
-    ``precision``: the extractor's arithmetic (``gsff_plugin.features.PRECISIONS``; "auto": bfloat16 DISK on AMX).
+    ``precision``: the extractor's arithmetic (``gsff_plugin.features.PRECISIONS``; docs/THROUGHPUT.md).
     """
 
     num_keypoints: int = 2048
@@ -61,7 +61,7 @@ class LocalizerConfig:
     refine_radius: int = 2
     refine_min_score: float = 0.75
     refine_max_error: float = 2.0
-    precision: str = "auto"
+    precision: str = "float32"
 
     def __post_init__(self) -> None:
         for name, low in (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1)):

@@ -202,7 +202,9 @@ def test_cuda_descriptors_agree_with_the_cpu_ones(name):
 
 
 def test_precision_auto_is_bfloat16_for_disk_on_an_amx_cpu_only():
-    """"auto" follows the CPU probe for DISK; ALIKED (float32 only) stays float32 and refuses bfloat16."""
+    """"auto" follows the CPU probe for DISK; ALIKED (float32 only) stays float32 and refuses bfloat16; the
+    default is float32."""
+    assert get_extractor("disk").precision == "float32"
     assert get_extractor("disk", "cpu", "auto").precision == ("bfloat16" if fast_bfloat16_cpu() else "float32")
     assert get_extractor("disk", "cpu", "float32").precision == "float32"
     assert get_extractor("aliked-t16", "cpu", "auto").precision == "float32"

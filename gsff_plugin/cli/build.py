@@ -29,7 +29,8 @@ def register(subparsers) -> None:
                         help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
                              "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
     parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
-                        help="extractor arithmetic (auto: bfloat16 for DISK on a CPU with AMX, else float32)")
+                        help="extractor arithmetic (default float32; auto: bfloat16 for DISK on a CPU with AMX, "
+                             "about 2x faster, docs/THROUGHPUT.md)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
     parser.set_defaults(func=run)
 

@@ -25,7 +25,8 @@ def register(subparsers) -> None:
     parser.add_argument("--refine-iterations", type=int,
                         help="rounds of dense refinement after the first pose (default 2; 0 = none; needs DISK)")
     parser.add_argument("--precision", choices=["auto", "float32", "bfloat16"],
-                        help="extractor arithmetic (auto: bfloat16 for DISK on a CPU with AMX, else float32)")
+                        help="extractor arithmetic (default float32; auto: bfloat16 for DISK on a CPU with AMX, "
+                             "about 2x faster, docs/THROUGHPUT.md)")
     parser.set_defaults(func=run)
 
 
