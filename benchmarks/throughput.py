@@ -10,6 +10,10 @@ average is printed with each table: on a shared CPU compare the ratios, not the 
 
     python benchmarks/throughput.py --map MAP --scene SCENE [--presets default fast]
         [--precisions float32 bfloat16] [--repeats 2] [--max-queries N] [--threads N]
+    python benchmarks/throughput.py --refine-points 1000000 [--repeats 2]
+
+``--refine-points N`` times one refinement round (``refine_correspondences``) of N map points projecting into
+a 640x480 smooth random 128-D dense map, each point's descriptor that of a pixel within 1 px plus noise.
 
 SCENE is a scene folder prepared by benchmarks/accuracy.py (``queries_with_intrinsics.txt``,
 ``queries_gt.txt``, ``images/``), MAP a map built from it (``gsff build`` or accuracy.py's ``maps/``).
@@ -80,10 +84,40 @@ def build_table(map_dir: Path) -> list[str]:
         f"\n{views} views, extractor {info['extractor']} in {precision}"]
 
 
+def refine_timing(count: int, repeats: int) -> str:
+    """Min / median ms of one refinement round of ``count`` points on a random dense map, and the points kept."""
+    import pycolmap
+
+    from gsff_plugin.refinement import refine_correspondences
+
+    width, height, dim, focal = 640, 480, 128, 500.0
+    rng = np.random.default_rng(0)
+    noise = torch.from_numpy(rng.standard_normal((1, dim, height + 2, width + 2), dtype=np.float32))
+    dense = torch.nn.functional.normalize(torch.nn.functional.avg_pool2d(noise, 3, 1)[0].permute(1, 2, 0), dim=-1)
+    dense = dense.contiguous()
+    pixels = rng.uniform([0, 0], [width, height], (count, 2))
+    near = np.clip(np.floor(pixels + rng.integers(-1, 2, (count, 2))), 0, [width - 1, height - 1]).astype(int)
+    jitter = torch.from_numpy(rng.standard_normal((count, dim), dtype=np.float32))
+    descriptors = torch.nn.functional.normalize(dense[near[:, 1], near[:, 0]] + 0.03 * jitter, dim=1)
+    depth = rng.uniform(2.0, 5.0, count)
+    xyz = np.column_stack([(pixels - [width / 2, height / 2]) / focal * depth[:, None], depth])
+    camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=width, height=height,
+                             params=[focal, width / 2, height / 2])
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        kept = refine_correspondences(dense, xyz, descriptors, camera, np.eye(4))
+        seconds.append(time.perf_counter() - start)
+    return (f"refinement of {count} points: {1e3 * min(seconds):.0f} / {1e3 * statistics.median(seconds):.0f} ms "
+            f"min / median, {len(kept)} kept, torch threads {torch.get_num_threads()}, "
+            f"load average {os.getloadavg()[0]:.1f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--map", type=Path, required=True)
-    parser.add_argument("--scene", type=Path, required=True)
+    parser.add_argument("--map", type=Path)
+    parser.add_argument("--scene", type=Path)
+    parser.add_argument("--refine-points", type=int, help="time the refinement of this many points instead")
     parser.add_argument("--presets", nargs="+", default=["default", "fast"], choices=["default", "sparse", "fast"])
     parser.add_argument("--precisions", nargs="+", default=["float32", "bfloat16"],
                         choices=["float32", "bfloat16", "auto"])
@@ -95,6 +129,11 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     else:
         apply_thread_policy()
+    if args.refine_points:
+        print(refine_timing(args.refine_points, args.repeats))
+        return
+    if args.map is None or args.scene is None:
+        parser.error("--map and --scene are needed (or --refine-points)")
     gsff_map = GSFFMap.load(args.map, with_tracks=False)
     scene = read_scene(args.scene)
     print(f"{args.map}: {len(gsff_map)} points; torch threads {torch.get_num_threads()}; "
