@@ -21,15 +21,16 @@ import torch
 
 NEAR_PLANE = 1e-6
 """Points with a camera-frame depth at or below this (in map units) are behind the camera and skipped."""
-TILE = 4
+TILE = 1
 """Side (px) of the image tiles whose points are scored together: one matrix product of their descriptors with
-the ``(TILE + 2 radius)^2`` pixels their windows can reach (the tile and a ``radius`` border). 4 with 8-point
-row blocks was the fastest of 1/2/4/8 px x 8/16/32 points at 18k map points (docs/THROUGHPUT.md)."""
+the ``(TILE + 2 radius)^2`` pixels their windows can reach (the tile and a ``radius`` border). 1 px (the points
+of a pixel against its window) with 8-point row blocks was the fastest tried at 18k and at 1M map points
+(docs/THROUGHPUT.md)."""
 POINTS_PER_ROW_BLOCK = 8
 """A tile's points go into row blocks of this many (the last one padded with zero rows)."""
 BLOCKS_PER_STEP = 512
-"""Row blocks scored at once: ``BLOCKS_PER_STEP * (TILE + 2 radius)^2 * D`` floats of pixels (17 MB for
-radius 2, D 128) and as many ``POINTS_PER_ROW_BLOCK``-row score blocks (1 MB)."""
+"""Row blocks scored at once: ``BLOCKS_PER_STEP * (TILE + 2 radius)^2 * D`` floats of pixels (6.6 MB for
+radius 2, D 128, TILE 1) and as many ``POINTS_PER_ROW_BLOCK``-row score blocks (0.4 MB)."""
 
 
 @dataclass(frozen=True)
