@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from .errors import InvalidConfigError
-from .features import DEFAULT_EXTRACTOR, available_extractors
+from .features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
 from .raster.weights import BACKENDS
 from .registration import SAMPLE_AT
 from .splitting import check_beta
@@ -60,6 +60,9 @@ class BuildConfig:
         "help": "where each view's feature is sampled: the projected Gaussian centre, the paper's argmax pixel, "
                 "or auto (centre with extractors whose maps get refined, such as DISK, else argmax)",
         "choices": ("auto", *SAMPLE_AT)})
+    precision: str = field(default="float32", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
+                "faster, but 10 % above float32's snowmiku error, docs/THROUGHPUT.md)", "choices": PRECISIONS})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -72,6 +75,8 @@ class BuildConfig:
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
             )
+        if self.precision not in PRECISIONS:
+            raise InvalidConfigError(f"precision = {self.precision!r} is unknown; use one of {', '.join(PRECISIONS)}")
         for name in ("extractor", "backend"):
             value = getattr(self, name)
             if not isinstance(value, str) or not value:

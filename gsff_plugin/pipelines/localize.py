@@ -30,7 +30,7 @@ from ..adapters.pose import estimate_pose
 from ..config import check_integers
 from ..devices import resolve_device
 from ..errors import GSFFError, InvalidConfigError, MapFormatError
-from ..features import get_extractor
+from ..features import PRECISIONS, get_extractor
 from ..gsff_map import GSFFMap
 from ..matching import many_to_one_count, match_descriptors
 from ..progress import progress
@@ -72,6 +72,9 @@ class LocalizerConfig:
     refine_min_score: float = field(default=0.75, metadata={"help": "least cosine of a refined point"})
     refine_max_error: float = field(default=2.0, metadata={
         "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
+    precision: str = field(default="float32", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
+                "faster, docs/THROUGHPUT.md)", "choices": PRECISIONS})
 
     def __post_init__(self) -> None:
         check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
@@ -159,7 +162,7 @@ def localize_image(
     pycolmap's RANSAC + refinement with COLMAP-convention points.
     """
     config = config or LocalizerConfig()
-    extractor = get_extractor(gsff_map.extractor, device)
+    extractor = get_extractor(gsff_map.extractor, device, config.precision)
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
 
     start = time.perf_counter()
@@ -246,7 +249,8 @@ def localize(
     gsff_map = read_map(map_dir, with_tracks=False)
     if len(gsff_map) == 0:
         raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
-    if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
+    extractor = get_extractor(gsff_map.extractor, device, config.precision)
+    if config.refine_iterations > 0 and not extractor.has_dense_descriptors:
         logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
     query_list = read_query_list(queries)
     images_dir = Path(images_dir)
