@@ -183,7 +183,7 @@ def test_batch_records_failures_and_keeps_going(scene, geometric_map, tmp_path):
 def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
     empty = GSFFMap(xyz=np.zeros((0, 3)), descriptors=np.zeros((0, 128), np.float32), extractor=DEFAULT_EXTRACTOR,
                     max_size=640)
-    monkeypatch.setattr(GSFFMap, "load", classmethod(lambda cls, *args, **kwargs: empty))
+    monkeypatch.setattr("gsff_plugin.pipelines.localize.read_map", lambda *args, **kwargs: empty)
     (tmp_path / "queries.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
     with pytest.raises(MapFormatError, match="no points"):
         localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", device="cpu")
