@@ -31,26 +31,57 @@ def num_camera_params(model: str) -> int:
 
 
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines."""
+    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines (a UTF-8 byte-order
+    mark at the start is ignored; a binary file is an InputFileError)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as error:
         raise InputFileError(f"{path}: cannot read ({error})") from error
+    except UnicodeDecodeError as error:
+        raise InputFileError(f"{path}: not a UTF-8 text file ({error.reason} at byte {error.start}); "
+                             "give the text file itself") from error
+    if "\0" in text:
+        raise InputFileError(f"{path}: not a text file (holds NUL bytes); give the text file itself")
     lines = [(number, line.split()) for number, line in enumerate(text.splitlines(), start=1)]
     return [(number, fields) for number, fields in lines if fields and not fields[0].startswith("#")]
 
 
+def invalid_intrinsics(camera: pycolmap.Camera) -> str:
+    """What makes ``camera`` unusable for a pose (size <= 0, non-finite parameters, focal length <= 0), or ""."""
+    params = np.asarray(camera.params, dtype=np.float64)
+    if camera.width <= 0 or camera.height <= 0:
+        return f"image size {camera.width}x{camera.height} must be positive"
+    if not np.isfinite(params).all():
+        return f"camera parameters {params.tolist()} must be finite"
+    focal = params[list(camera.focal_length_idxs())]
+    if (focal <= 0).any():
+        return (f"{camera.model_name} focal length {focal.tolist()} must be > 0 px (a negative focal length "
+                "would give a pose turned by 180 deg); give the camera's intrinsics")
+    return ""
+
+
 def read_query_list(path: str | Path) -> list[tuple[str, pycolmap.Camera]]:
-    """``(name, camera)`` per line of a query list with intrinsics, in file order."""
+    """``(name, camera)`` per line of a query list with intrinsics, in file order. A file with no query, a name
+    listed twice and a camera with a focal length <= 0 are InputFileErrors."""
     path = Path(path)
-    queries = []
-    for number, fields in _data_lines(path):
+    queries, lines_of = [], {}
+    lines = _data_lines(path)
+    if not lines:
+        raise InputFileError(
+            f"{path}: no query in the file (empty, or only comments); expected lines 'name MODEL width height "
+            "params...'"
+        )
+    for number, fields in lines:
         where = f"{path}:{number}"
         if len(fields) < 4:
             raise InputFileError(
                 f"{where}: expected 'name MODEL width height params...', got {' '.join(fields)!r}"
             )
         name, model = fields[0], fields[1]
+        if name in lines_of:
+            raise InputFileError(f"{where}: query {name!r} is listed again (first on line {lines_of[name]}); "
+                                 "list each query once")
+        lines_of[name] = number
         if model not in CAMERA_MODELS:
             raise UnsupportedCameraError(
                 f"{where}: unknown camera model {model!r} in line {' '.join(fields)!r}; expected a COLMAP "
@@ -68,7 +99,11 @@ def read_query_list(path: str | Path) -> list[tuple[str, pycolmap.Camera]]:
             )
         if width <= 0 or height <= 0 or not all(map(math.isfinite, params)):
             raise InputFileError(f"{where}: image size must be positive and parameters finite")
-        queries.append((name, pycolmap.Camera(model=model, width=width, height=height, params=params)))
+        camera = pycolmap.Camera(model=model, width=width, height=height, params=params)
+        problem = invalid_intrinsics(camera)
+        if problem:
+            raise InputFileError(f"{where}: {problem}")
+        queries.append((name, camera))
     return queries
 
 
@@ -82,6 +117,13 @@ def write_query_list(path: str | Path, queries: list[tuple[str, pycolmap.Camera]
         for name, camera in queries
     ]
     atomic_write_text(path, "".join(line + "\n" for line in lines))
+
+
+def result_line(name: str, cam_from_world: np.ndarray) -> str:
+    """One results line ``name qw qx qy qz tx ty tz`` (full float precision) of a 4x4 world-to-camera pose."""
+    pose = np.asarray(cam_from_world, dtype=np.float64)
+    quat = matrix_to_quaternion(torch.from_numpy(pose[None, :3, :3]))[0].numpy()
+    return " ".join([name] + [repr(float(v)) for v in (*quat, *pose[:3, 3])])
 
 
 def write_results(path: str | Path, poses: dict[str, np.ndarray]) -> None:

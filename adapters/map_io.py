@@ -267,6 +267,32 @@ def _read_observations(
     )
 
 
+def _check_agreement(folder: Path, record: dict, extractor: str, arrays: dict, rec: pycolmap.Reconstruction) -> None:
+    """descriptors.h5 against build.json (extractor, descriptor dimension, point count) and sparse/ (xyz)."""
+    descriptors, xyz = arrays["descriptors"], np.asarray(arrays["xyz"], dtype=np.float64)
+    facts = [
+        ("extractor", extractor, record.get("extractor", extractor)),
+        ("descriptor dimension", descriptors.shape[1] if descriptors.ndim == 2 else None,
+         record.get("descriptor_dim", descriptors.shape[1] if descriptors.ndim == 2 else None)),
+        ("point count", len(descriptors), record.get("counts", {}).get("points", len(descriptors))),
+    ]
+    for what, stored, recorded in facts:
+        if stored != recorded:
+            raise MapFormatError(
+                f"{folder}: {DESCRIPTORS_FILE} has {what} {stored!r} but {BUILD_FILE} records {recorded!r} (files "
+                f"of different builds?); {_rebuild(folder)}"
+            )
+    ids = arrays["point3D_ids"].tolist()
+    sparse_xyz = np.array([rec.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
+    scale = max(1.0, float(np.abs(sparse_xyz).max(initial=0.0)))
+    if len(ids) and xyz.shape == sparse_xyz.shape and np.abs(sparse_xyz - xyz).max() > 1e-6 * scale:
+        worst = int(np.argmax(np.abs(sparse_xyz - xyz).max(axis=1)))
+        raise MapFormatError(
+            f"{folder}: point3D {ids[worst]} is at {xyz[worst].tolist()} in {DESCRIPTORS_FILE} but at "
+            f"{sparse_xyz[worst].tolist()} in {SPARSE_DIR}/ (files of different builds?); {_rebuild(folder)}"
+        )
+
+
 def read_map(folder: str | Path, expected_extractor: str | None = None, with_tracks: bool = True) -> GSFFMap:
     """Read a map folder written by ``write_map``. Needs neither the 3DGS nor the images.
 
@@ -317,6 +343,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
         raise MapFormatError(
             f"{folder}: {DESCRIPTORS_FILE} and {SPARSE_DIR}/ hold different point3D ids; {_rebuild(folder)}"
         )
+    _check_agreement(folder, record, extractor, arrays, rec)
     try:
         return GSFFMap(
             point_ids=point_ids,

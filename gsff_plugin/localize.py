@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +24,14 @@ import torch
 
 from . import logger
 from .devices import resolve_device
-from .errors import GSFFError, InvalidConfigError, MapFormatError
+from .errors import (
+    GSFFError,
+    InputFileError,
+    InvalidConfigError,
+    MapFormatError,
+    OutputExistsError,
+    UnsupportedCameraError,
+)
 from .features import get_extractor
 from .gsff_map import GSFFMap
 from .matching import many_to_one_count, match_descriptors
@@ -33,19 +42,32 @@ REFERENCE_EDGE = 640
 """Longest image edge (px) at which ``ransac_max_error`` is given; it is scaled with the working resolution."""
 
 MIN_MATCHES = 4
+LOW_CONFIDENCE = "low_confidence"
+"""The failure reason of a pose the confidence gate does not pass (its failed tests are in ``doubts``)."""
+JPEG_TAIL = 4096
+"""Bytes at the end of a JPEG searched for its end-of-image marker (a truncated file has none)."""
 REFINE_MIN_TRIALS = 100
 """RANSAC trials of a refinement round: its correspondences are mostly inliers, so few trials reach the confidence."""
 REFINE_MIN_INLIERS = 50
 """A refinement round whose pose has fewer inliers is dropped (the pose before it is kept)."""
 
 
+def _require_range(name: str, value, low: float, high: float, what: str) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value)
+                                                                               and low <= value <= high):
+        raise InvalidConfigError(f"{name} = {value!r} must be {what}")
+
+
 @dataclass(frozen=True)
 class LocalizerConfig:
-    """Query-side settings: STDLoc's for matching and the first pose (see REFERENCE.md), then the refinement.
+    """Query-side settings: STDLoc's for matching and the first pose (see REFERENCE.md), then the refinement,
+    then the confidence gate.
 
     ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
     resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
     ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
+    A pose the gate does not pass is a failure with reason ``low_confidence`` (thresholds measured by
+    ``benchmarks/confidence_gate.py``, docs/RESULTS.md); the refinement's thresholds apply only when it ran.
     """
 
     num_keypoints: int = 2048
@@ -60,17 +82,36 @@ class LocalizerConfig:
     refine_radius: int = 2
     refine_min_score: float = 0.75
     refine_max_error: float = 2.0
+    confidence_gate: bool = True
+    """Judge every pose by the thresholds below (False: every pose PnP finds is returned)."""
+    min_inliers: int = 70
+    """Fewest RANSAC inliers of the first pose."""
+    min_inlier_ratio: float = 0.04
+    """Fewest inliers of the first pose per match."""
+    min_refined_inliers: int = 0
+    """Fewest inliers of the refined pose (a refinement that gave no pose counts 0)."""
+    max_refine_rotation_deg: float = 5.0
+    """Largest rotation (deg) from the first pose to the refined one."""
+    max_refine_shift: float = 0.1
+    """Largest camera-centre move from the first pose to the refined one, per median inlier depth."""
 
     def __post_init__(self) -> None:
-        for name, low in (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1)):
+        integers = (("num_keypoints", 1), ("min_trials", 1), ("refine_iterations", 0), ("refine_radius", 1),
+                    ("min_inliers", 0), ("min_refined_inliers", 0))
+        for name, low in integers:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise InvalidConfigError(f"{name} = {value!r} must be an integer >= {low}")
         if self.max_trials < self.min_trials:
             raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
-        for name in ("ransac_max_error", "refine_max_error"):
-            if not getattr(self, name) > 0:
-                raise InvalidConfigError(f"{name} = {getattr(self, name)!r} must be > 0 pixels")
+        for name in ("match_threshold", "refine_min_score"):
+            _require_range(name, getattr(self, name), -1.0, 1.0, "a cosine in [-1, 1]")
+        for name in ("ransac_max_error", "refine_max_error", "max_refine_rotation_deg", "max_refine_shift"):
+            value = getattr(self, name)
+            _require_range(name, value, 0.0, math.inf, "a finite number > 0")
+            if value == 0:
+                raise InvalidConfigError(f"{name} = {value!r} must be > 0")
+        _require_range("min_inlier_ratio", self.min_inlier_ratio, 0.0, 1.0, "a share in [0, 1]")
         if not 0 < self.confidence < 1:
             raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
 
@@ -91,7 +132,12 @@ class LocalizerConfig:
 
 @dataclass
 class LocalizationResult:
-    """One query's outcome. ``cam_from_world`` (4x4 world-to-camera) is None when ``success`` is False."""
+    """One query's outcome. ``cam_from_world`` (4x4 world-to-camera) is None when ``success`` is False.
+
+    ``inlier_ratio`` = first-pose inliers / matches; ``refine_rotation_deg`` and ``refine_shift`` (camera-centre
+    move per median inlier depth) compare the refined pose with the first one (0 without refinement);
+    ``doubts`` lists the gate's failed tests (reason ``low_confidence``).
+    """
 
     name: str
     success: bool
@@ -102,7 +148,11 @@ class LocalizationResult:
     num_inliers: int = 0
     num_refined: int = 0
     num_refined_inliers: int = 0
+    inlier_ratio: float = 0.0
+    refine_rotation_deg: float = 0.0
+    refine_shift: float = 0.0
     reason: str = ""
+    doubts: list[str] = dataclasses.field(default_factory=list)
     extract_ms: float = 0.0
     match_ms: float = 0.0
     pnp_ms: float = 0.0
@@ -145,11 +195,17 @@ def localize_image(
 
     The image is resized to the map's working resolution and the camera rescaled to match; keypoints come from
     the map's extractor; each keypoint is matched to its nearest map descriptor by cosine; the pose comes from
-    pycolmap's RANSAC + refinement with COLMAP-convention points.
+    pycolmap's RANSAC + refinement with COLMAP-convention points, then the dense refinement. A pose below the
+    confidence gate comes back with ``success=False``, reason ``low_confidence`` and its numbers. A camera with
+    a focal length <= 0 or non-finite parameters raises ``UnsupportedCameraError``.
     """
+    from .adapters.hloc_io import invalid_intrinsics
     from .adapters.pose import estimate_pose
 
     config = config or LocalizerConfig()
+    problem = invalid_intrinsics(camera)
+    if problem:
+        raise UnsupportedCameraError(f"query {name or 'image'}: {problem}")
     extractor = get_extractor(gsff_map.extractor, device)
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
 
@@ -187,11 +243,50 @@ def localize_image(
     result.success = True
     result.cam_from_world = estimate.cam_from_world
     result.num_inliers = int(estimate.num_inliers)
-    if config.refine_iterations > 0 and keypoints.dense is not None:
+    result.inlier_ratio = result.num_inliers / result.num_matches
+    refined = config.refine_iterations > 0 and keypoints.dense is not None
+    if refined:
         start = time.perf_counter()
+        first = result.cam_from_world
         _refine(result, gsff_map, keypoints.dense, map_descriptors.descriptors, camera, config)
         result.refine_ms = 1e3 * (time.perf_counter() - start)
+        inliers = points3d[estimate.inlier_mask]
+        result.refine_rotation_deg, result.refine_shift = pose_change(first, result.cam_from_world, inliers)
+    if config.confidence_gate:
+        result.doubts = doubts(result, config, refined)
+        if result.doubts:
+            result.success, result.cam_from_world, result.reason = False, None, LOW_CONFIDENCE
     return result
+
+
+def pose_change(first: np.ndarray, second: np.ndarray, points3d: np.ndarray) -> tuple[float, float]:
+    """``(degrees, shift)`` from world-to-camera pose ``first`` to ``second``: the angle of the relative rotation
+    and the distance between the camera centres per median depth of ``points3d (n, 3)`` under ``first``."""
+    relative = second[:3, :3] @ first[:3, :3].T
+    degrees = math.degrees(math.acos(float(np.clip((np.trace(relative) - 1) / 2, -1.0, 1.0))))
+    centres = [-pose[:3, :3].T @ pose[:3, 3] for pose in (first, second)]
+    depth = float(np.median(points3d @ first[2, :3] + first[2, 3])) if len(points3d) else 0.0
+    shift = float(np.linalg.norm(centres[1] - centres[0])) / depth if depth > 0 else math.inf
+    return degrees, shift
+
+
+def doubts(result: LocalizationResult, config: LocalizerConfig, refined: bool) -> list[str]:
+    """The confidence gate's tests that ``result`` fails (empty: confident); ``refined``: refinement ran."""
+    tests = [
+        (result.num_inliers >= config.min_inliers, f"inliers {result.num_inliers} < {config.min_inliers}"),
+        (result.inlier_ratio >= config.min_inlier_ratio,
+         f"inlier ratio {result.inlier_ratio:.3f} < {config.min_inlier_ratio}"),
+    ]
+    if refined:
+        tests += [
+            (result.num_refined_inliers >= config.min_refined_inliers,
+             f"refined inliers {result.num_refined_inliers} < {config.min_refined_inliers}"),
+            (result.refine_rotation_deg <= config.max_refine_rotation_deg,
+             f"refinement turned the pose by {result.refine_rotation_deg:.2f} > {config.max_refine_rotation_deg} deg"),
+            (result.refine_shift <= config.max_refine_shift,
+             f"refinement moved the camera by {result.refine_shift:.3f} > {config.max_refine_shift} of the depth"),
+        ]
+    return [message for passed, message in tests if not passed]
 
 
 def _at_working_size(pixels_at_reference: float, camera) -> float:
@@ -234,49 +329,166 @@ def localize(
     device: str = "auto",
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
-    ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results."""
-    from .adapters.atomic import atomic_write_text
-    from .adapters.hloc_io import read_query_list, write_results
-    from .adapters.images import read_image
+    ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
+
+    Results and statistics are appended as each query finishes (``adapters.line_log``); a query that fails for
+    any reason (its exception included) is a stats line with its reason and a warning, and the batch goes on.
+    Ctrl-C stops it with what is written (and the summary so far), then re-raises ``KeyboardInterrupt``. Before
+    any work: outputs that are inputs, a wrong images folder and a map the extractor cannot match are errors.
+    """
+    from .adapters.hloc_io import read_query_list
 
     config = config or LocalizerConfig()
     device = resolve_device(device)
-    gsff_map = GSFFMap.load(map_dir, with_tracks=False)
-    if len(gsff_map) == 0:
-        raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
-    if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
-        logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
-    query_list = read_query_list(queries)
-    images_dir = Path(images_dir)
-    results = []
-    for name, camera in progress(query_list, desc="localize", unit="query"):
-        try:
-            image = read_image(images_dir / name)
-        except GSFFError as error:
-            results.append(LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error)))
-            continue
-        try:
-            result = localize_image(gsff_map, image, camera, config, name=name, device=device)
-        except GSFFError as error:
-            result = LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error))
-        results.append(result)
-        if not result.success:
-            logger.warning("query %s not localized: %s", name, result.reason)
-
-    out = Path(out)
-    write_results(out, {r.name: r.cam_from_world for r in results if r.success})
-    stats_path, summary_path = stats_paths(out)
-    atomic_write_text(stats_path, "".join(json.dumps(r.stats()) + "\n" for r in results))
-    summary = summarize(results, config)
-    atomic_write_text(summary_path, json.dumps(summary, indent=2) + "\n")
+    out, images_dir = Path(out), Path(images_dir)
+    try:
+        query_list = read_query_list(queries)
+        _refuse_overwriting_inputs([out, *stats_paths(out)], Path(queries), Path(map_dir), images_dir,
+                                   [name for name, _ in query_list])
+        _require_some_images(images_dir, [name for name, _ in query_list])
+        gsff_map = GSFFMap.load(map_dir, with_tracks=False)
+        _check_map(gsff_map, Path(map_dir), config, device)
+    except KeyboardInterrupt:
+        logger.error("interrupted while loading the map, before the first query; nothing was written")
+        raise
+    results: list[LocalizationResult] = []
+    try:
+        _localize_batch(gsff_map, query_list, images_dir, out, config, device, results)
+    except KeyboardInterrupt:
+        _write_summary(out, results, config, interrupted=True)
+        logger.error("interrupted after %d of %d queries; their results are in %s, their stats in %s",
+                     len(results), len(query_list), out, stats_paths(out)[0])
+        raise
+    summary = _write_summary(out, results, config)
     logger.info(
-        "localized %d / %d queries; mean %.0f matches, %.0f inliers (%.0f after refinement); %.0f ms extract, "
-        "%.1f ms match, %.1f ms PnP, %.1f ms refinement",
-        summary["num_localized"], summary["num_queries"], summary["mean_matches"], summary["mean_inliers"],
-        summary["mean_refined_inliers"], summary["mean_extract_ms"], summary["mean_match_ms"], summary["mean_pnp_ms"],
-        summary["mean_refine_ms"],
+        "localized %d / %d queries (%d below the confidence gate); mean %.0f matches, %.0f inliers (%.0f after "
+        "refinement); %.0f ms extract, %.1f ms match, %.1f ms PnP, %.1f ms refinement",
+        summary["num_localized"], summary["num_queries"], summary["num_low_confidence"], summary["mean_matches"],
+        summary["mean_inliers"], summary["mean_refined_inliers"], summary["mean_extract_ms"],
+        summary["mean_match_ms"], summary["mean_pnp_ms"], summary["mean_refine_ms"],
     )
     return results
+
+
+def _localize_batch(gsff_map: GSFFMap, query_list: list, images_dir: Path, out: Path, config: LocalizerConfig,
+                    device: str, results: list[LocalizationResult]) -> None:
+    """The loop of ``localize``: each query's result appended to ``results`` and its lines written at once."""
+    from .adapters.hloc_io import result_line
+    from .adapters.line_log import LineLog
+
+    with LineLog(out) as poses, LineLog(stats_paths(out)[0]) as stats:
+        for name, camera in progress(query_list, desc="localize", unit="query"):
+            result = _localize_query(gsff_map, images_dir / name, camera, config, name, device)
+            if result.success:
+                poses.append(result_line(name, result.cam_from_world))
+            else:
+                details = f" ({'; '.join(result.doubts)})" if result.doubts else ""
+                logger.warning("query %s not localized: %s%s", name, result.reason, details)
+            stats.append(json.dumps(result.stats()))
+            results.append(result)
+
+
+def _localize_query(gsff_map: GSFFMap, path: Path, camera, config: LocalizerConfig, name: str,
+                    device: str) -> LocalizationResult:
+    """One query of a batch; any exception but KeyboardInterrupt becomes its failure with the reason."""
+    try:
+        image = read_query_image(path)
+        return localize_image(gsff_map, image, camera, config, name=name, device=device)
+    except GSFFError as error:
+        reason = str(error)
+    except Exception as error:  # noqa: BLE001  (one query's bug must not lose the batch)
+        logger.debug("query %s", name, exc_info=True)
+        reason = f"unexpected {type(error).__name__}: {error}"
+    return LocalizationResult(name=name, success=False, cam_from_world=None, reason=reason)
+
+
+def read_query_image(path: Path) -> torch.Tensor:
+    """(3,H,W) float [0,1] of a query image; a missing, empty, truncated file or a folder is an InputFileError."""
+    from .adapters.images import read_image
+
+    if path.is_dir():
+        raise InputFileError(f"{path}: a folder, not an image; list image files in the queries")
+    if not path.is_file():
+        raise InputFileError(f"{path}: cannot read the image (missing); check --images and the query name")
+    size = path.stat().st_size
+    if size == 0:
+        raise InputFileError(f"{path}: cannot read the image (empty file)")
+    with open(path, "rb") as file:
+        head = file.read(2)
+        file.seek(max(0, size - JPEG_TAIL))
+        tail = file.read()
+    if head == b"\xff\xd8" and b"\xff\xd9" not in tail:  # JPEG with no end-of-image marker
+        raise InputFileError(f"{path}: truncated JPEG (no end-of-image marker); copy the image again")
+    return read_image(path)
+
+
+def _refuse_overwriting_inputs(outputs: list[Path], queries: Path, map_dir: Path, images_dir: Path,
+                               names: list[str]) -> None:
+    """OutputExistsError when an output is (or resolves to) the query list, a file of the map folder or a query
+    image; InputFileError when it is a folder."""
+    inputs = [(queries, "the query list")]
+    if map_dir.is_dir():
+        inputs += [(map_dir, "the map folder")]
+        inputs += [(path, "a file of the map folder") for path in map_dir.rglob("*") if path.is_file()]
+    inputs += [(images_dir / name, "a query image") for name in names]
+    for output in outputs:
+        if output.is_dir():
+            raise InputFileError(f"--out {output}: is a folder (results {outputs[0].name}); give a file path")
+        for path, what in inputs:
+            if _same_file(output, path):
+                raise OutputExistsError(
+                    f"--out {outputs[0]}: would write {output}, which is {what} ({path}); localize never "
+                    "overwrites an input: choose another --out"
+                )
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.exists() and b.exists():
+        return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
+
+
+def _require_some_images(images_dir: Path, names: list[str]) -> None:
+    """InputFileError when none of the query images exists under ``images_dir`` (a wrong --images)."""
+    if not any((images_dir / name).exists() for name in names):
+        raise InputFileError(
+            f"--images {images_dir}: none of the {len(names)} query images is there (first: "
+            f"{images_dir / names[0]}); give the folder the query names are relative to"
+        )
+
+
+def _check_map(gsff_map: GSFFMap, map_dir: Path, config: LocalizerConfig, device: str) -> None:
+    """Raise what would fail every query (no points, descriptors of another dimension than the extractor's);
+    warn once of a map whose build recorded likely misaligned Gaussians."""
+    if len(gsff_map) == 0:
+        raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
+    extractor = get_extractor(gsff_map.extractor, device)
+    if extractor.dim != gsff_map.descriptor_dim:
+        raise MapFormatError(
+            f"{map_dir}: the map's descriptors are {gsff_map.descriptor_dim}-D but its extractor "
+            f"{gsff_map.extractor} gives {extractor.dim}-D ones; rebuild the map (gsff build --features "
+            f"{gsff_map.extractor})"
+        )
+    alignment = (gsff_map.stats or {}).get("alignment") or {}
+    if alignment.get("likely_misaligned"):
+        logger.warning(
+            "%s was built from Gaussians that look misaligned with the COLMAP cameras (%.1f %% of the Gaussians "
+            "in view; build.json stats.alignment): poses may be far off; rebuild it from aligned Gaussians",
+            map_dir, 100 * float(alignment.get("visible_share", 0.0)),
+        )
+    if config.refine_iterations > 0 and not extractor.has_dense_descriptors:
+        logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
+
+
+def _write_summary(out: Path, results: list[LocalizationResult], config: LocalizerConfig,
+                   interrupted: bool = False) -> dict:
+    from .adapters.atomic import atomic_write_text
+
+    summary = summarize(results, config)
+    if interrupted:
+        summary["interrupted"] = True
+    atomic_write_text(stats_paths(out)[1], json.dumps(summary, indent=2) + "\n")
+    return summary
 
 
 def stats_paths(results_path: Path) -> tuple[Path, Path]:
@@ -293,6 +505,7 @@ def summarize(results: list[LocalizationResult], config: LocalizerConfig) -> dic
     return {
         "num_queries": len(results),
         "num_localized": sum(r.success for r in results),
+        "num_low_confidence": sum(r.reason == LOW_CONFIDENCE for r in results),
         "failed": {r.name: r.reason for r in results if not r.success},
         "mean_keypoints": mean("num_keypoints"),
         "mean_matches": mean("num_matches"),

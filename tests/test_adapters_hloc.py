@@ -157,3 +157,50 @@ def test_query_list_unknown_model_and_bad_params(tmp_path):
     path.write_text("bad.png PINHOLE 640 480.5 500 500 320 240\n")
     with pytest.raises(InputFileError, match=r"q.txt:1: bad number"):
         read_query_list(path)
+
+
+def test_query_list_byte_order_mark_is_ignored(tmp_path):
+    path = tmp_path / "q.txt"
+    path.write_bytes("a.png PINHOLE 640 480 500 501 320 240\nb.png SIMPLE_PINHOLE 64 48 50 32 24\n".encode("utf-8-sig"))
+    queries = read_query_list(path)
+    assert [name for name, _ in queries] == ["a.png", "b.png"]
+    assert queries[0][1].params.tolist() == [500, 501, 320, 240]
+
+
+@pytest.mark.parametrize("text", ["", "\n\n", "# only a comment\n", "\ufeff"])
+def test_query_list_without_queries_names_the_file(tmp_path, text):
+    path = tmp_path / "empty_queries.txt"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(InputFileError, match=r"empty_queries.txt: no query in the file"):
+        read_query_list(path)
+
+
+@pytest.mark.parametrize("data", [
+    b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00\x10",  # a PNG given as --queries
+    bytes(range(256)) * 4,  # not UTF-8
+    b"a.png PINHOLE 640 480 500 500 320 240\n\x00\x00\x00\x00",  # UTF-8, but NUL bytes
+])
+def test_binary_query_list_is_a_clear_error(tmp_path, data):
+    path = tmp_path / "image.png"
+    path.write_bytes(data)
+    with pytest.raises(InputFileError, match=r"image.png: not a (UTF-8 )?text file"):
+        read_query_list(path)
+
+
+@pytest.mark.parametrize("line, message", [
+    ("a.png PINHOLE 640 480 -500 500 320 240", r"q.txt:1: PINHOLE focal length \[-500.0, 500.0\] must be > 0"),
+    ("a.png SIMPLE_RADIAL 640 480 0 320 240 0.01", r"q.txt:1: SIMPLE_RADIAL focal length \[0.0\] must be > 0"),
+])
+def test_query_list_refuses_non_positive_focal_lengths(tmp_path, line, message):
+    path = tmp_path / "q.txt"
+    path.write_text(line + "\n")
+    with pytest.raises(InputFileError, match=message):
+        read_query_list(path)
+
+
+def test_query_listed_twice_is_refused(tmp_path):
+    path = tmp_path / "q.txt"
+    path.write_text("a.png PINHOLE 64 48 50 50 32 24\nb.png PINHOLE 64 48 50 50 32 24\n"
+                    "a.png PINHOLE 64 48 50 50 32 24\n")
+    with pytest.raises(InputFileError, match=r"q.txt:3: query 'a.png' is listed again \(first on line 1\)"):
+        read_query_list(path)

@@ -10,6 +10,7 @@ end to end.
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pycolmap
@@ -20,7 +21,16 @@ from gsff_plugin.eval.metrics import compute_errors
 from gsff_plugin.errors import MapFormatError
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap, Observations
-from gsff_plugin.localize import LocalizationResult, LocalizerConfig, _refine, localize, localize_image, stats_paths
+from gsff_plugin.localize import (
+    LOW_CONFIDENCE,
+    LocalizationResult,
+    LocalizerConfig,
+    _refine,
+    localize,
+    localize_image,
+    pose_change,
+    stats_paths,
+)
 
 
 @pytest.fixture(scope="module")
@@ -178,6 +188,7 @@ def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
                     max_size=640)
     monkeypatch.setattr(GSFFMap, "load", classmethod(lambda cls, *args, **kwargs: empty))
     (tmp_path / "queries.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
+    (tmp_path / "a.png").write_bytes(b"")
     with pytest.raises(MapFormatError, match="no points"):
         localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", device="cpu")
 
@@ -185,6 +196,11 @@ def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
 @pytest.mark.parametrize("setting", [
     {"refine_radius": 0}, {"refine_iterations": -1}, {"num_keypoints": 0}, {"min_trials": 10, "max_trials": 5},
     {"refine_max_error": 0.0}, {"ransac_max_error": -1.0}, {"confidence": 1.0}, {"refine_iterations": 1.5},
+    {"match_threshold": 5.0}, {"match_threshold": math.nan}, {"match_threshold": -1.01},
+    {"match_threshold": math.inf}, {"ransac_max_error": math.inf}, {"ransac_max_error": math.nan},
+    {"refine_max_error": math.inf}, {"refine_min_score": math.nan}, {"min_inliers": -1},
+    {"min_inlier_ratio": 1.5}, {"min_inlier_ratio": math.nan}, {"max_refine_rotation_deg": math.inf},
+    {"max_refine_shift": 0.0}, {"min_refined_inliers": 2.5},
 ])
 def test_settings_out_of_range_are_clear_errors(setting):
     from gsff_plugin.errors import InvalidConfigError
@@ -193,3 +209,56 @@ def test_settings_out_of_range_are_clear_errors(setting):
     with pytest.raises(InvalidConfigError, match=name):
         LocalizerConfig(**setting)
     assert LocalizerConfig.preset("sparse").refine_iterations == 0
+
+
+def test_foreign_images_are_low_confidence_with_their_numbers(scene, geometric_map):
+    """Random noise against the demo room's map: PnP finds some pose (a few inliers among many matches), the
+    gate turns it into a failure that keeps the numbers. The room's own queries pass the gate (first test)."""
+    view = scene.query_views[0]
+    noise = torch.rand(3, view.height, view.width, generator=torch.Generator().manual_seed(0))
+    ungated = localize_image(geometric_map, noise, pinhole_camera(view), LocalizerConfig(confidence_gate=False))
+    result = localize_image(geometric_map, noise, pinhole_camera(view))
+    assert not result.success and result.reason == LOW_CONFIDENCE and result.cam_from_world is None
+    assert result.doubts and result.num_matches > 100
+    assert (result.num_inliers, result.num_matches) == (ungated.num_inliers, ungated.num_matches)
+    assert result.inlier_ratio == pytest.approx(result.num_inliers / result.num_matches)
+    gate = LocalizerConfig()
+    assert result.num_inliers < gate.min_inliers or result.inlier_ratio < gate.min_inlier_ratio
+
+
+def test_a_map_of_13_points_gives_no_confident_pose(scene, geometric_map):
+    rows = np.random.default_rng(0).choice(len(geometric_map), 13, replace=False)
+    tiny = GSFFMap(xyz=geometric_map.xyz[rows], descriptors=geometric_map.descriptors[rows],
+                   extractor=DEFAULT_EXTRACTOR, max_size=geometric_map.max_size)
+    view, image = scene.query_views[0], scene.query_images[0]
+    result = localize_image(tiny, image, pinhole_camera(view), name=view.name)
+    assert not result.success and result.reason == LOW_CONFIDENCE
+    assert result.num_matches <= 2048 and f"inliers {result.num_inliers} < " in result.doubts[0]
+
+
+@pytest.mark.parametrize("params", [[-520.0, 520.0, 320.0, 240.0], [520.0, 0.0, 320.0, 240.0],
+                                    [520.0, 520.0, math.nan, 240.0]])
+def test_invalid_intrinsics_are_refused(scene, geometric_map, params):
+    from gsff_plugin.errors import UnsupportedCameraError
+
+    view, image = scene.query_views[0], scene.query_images[0]
+    camera = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height, params=params)
+    with pytest.raises(UnsupportedCameraError, match=r"query q.png: .*(focal length|must be finite)"):
+        localize_image(geometric_map, image, camera, name="q.png")
+
+
+def rigid(rotation: np.ndarray, centre) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rotation, -rotation @ np.asarray(centre, dtype=np.float64)
+    return pose
+
+
+def test_pose_change_against_hand_made_poses():
+    """A camera at the origin looking down +z at points 4 m away; the second pose is turned 3 deg about y and
+    its centre moved by (0.3, 0.4, 0) = 0.5 m: 3 deg and 0.5 / 4 of the median depth."""
+    points = np.array([[0.0, 0, 4], [1, 0, 4], [-1, 1, 4], [0, 2, 3], [0, 0, 8]])  # depths 4, 4, 4, 3, 8
+    first = rigid(np.eye(3), [0, 0, 0])
+    second = rigid(rotation_about([0, 1, 0], 3.0), [0.3, 0.4, 0.0])
+    degrees, shift = pose_change(first, second, points)
+    assert degrees == pytest.approx(3.0, abs=1e-9) and shift == pytest.approx(0.125, abs=1e-12)
+    assert pose_change(first, first, points) == (0.0, 0.0)

@@ -277,6 +277,15 @@ def test_failure_mid_write_leaves_nothing_behind(written, tmp_path, monkeypatch,
             "GSFFMap.rgb: shape",
         ),
         (lambda d: (d / "descriptors.h5").write_bytes(b"not hdf5"), "descriptors.h5: unreadable"),
+        # descriptors.h5 of another build than build.json or sparse/ beside it
+        (lambda d: _edit_h5(d, lambda f: f.attrs.__setitem__("extractor", "disk")),
+         r"descriptors.h5 has extractor 'disk' but build.json records 'aliked-n16'"),
+        (lambda d: _replace_h5(d, "descriptors", np.eye(NUM_POINTS, 8, dtype=np.float16) + 0.5),
+         rf"descriptors.h5 has descriptor dimension 8 but build.json records {DIM}"),
+        (lambda d: _edit_build(d, lambda r: r["counts"].__setitem__("points", NUM_POINTS - 1)),
+         rf"descriptors.h5 has point count {NUM_POINTS} but build.json records {NUM_POINTS - 1}"),
+        (lambda d: _edit_h5(d, lambda f: f["xyz"].__setitem__(7, f["xyz"][7] + [0, 0.01, 0])),
+         r"point3D \d+ is at .* in descriptors.h5 but at .* in sparse/"),
     ],
 )
 def test_bad_folders_raise_map_format_error(written, tmp_path, damage, message):
@@ -291,6 +300,16 @@ def test_bad_folders_raise_map_format_error(written, tmp_path, damage, message):
 def _edit_h5(folder: Path, edit) -> None:
     with h5py.File(folder / "descriptors.h5", "r+") as f:
         edit(f)
+
+
+def _edit_build(folder: Path, edit) -> None:
+    record = json.loads((folder / "build.json").read_text())
+    edit(record)
+    (folder / "build.json").write_text(json.dumps(record))
+
+
+def _replace_h5(folder: Path, name: str, data) -> None:
+    _edit_h5(folder, lambda f: f.__delitem__(name) or f.create_dataset(name, data=data))
 
 
 def test_another_extractor_is_an_error_naming_both(written):
@@ -420,3 +439,4 @@ def test_invalid_observations_are_rejected():
             **{**kwargs, "xyz": np.zeros((2, 3)), "descriptors": np.ones((2, 1))},
             observations=Observations([0, 1], [0], [[1, 1]], [0.5]),
         )
+

@@ -7,7 +7,8 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "localize", help="localize query images against a map (hloc results + per-query statistics)",
         description="Match query keypoints to a GSFF map and estimate poses with pycolmap. Writes RESULTS "
-                    "(hloc format, world-to-camera), RESULTS_stats.jsonl and RESULTS_summary.json.",
+                    "(hloc format, world-to-camera), RESULTS_stats.jsonl and RESULTS_summary.json, line by line "
+                    "as queries finish; a pose below the confidence gate is a failure (low_confidence).",
     )
     parser.add_argument("--map", required=True, help="map folder written by `gsff build`")
     parser.add_argument("--queries", required=True, help="hloc query list with intrinsics: name MODEL w h params...")
@@ -24,6 +25,9 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, help="RANSAC seed (default 0)")
     parser.add_argument("--refine-iterations", type=int,
                         help="rounds of dense refinement after the first pose (default 2; 0 = none; needs DISK)")
+    parser.add_argument("--no-confidence-gate", dest="confidence_gate", action="store_false", default=None,
+                        help="return every pose PnP finds (default: poses with too few inliers or that the "
+                             "refinement moves are failures, reason low_confidence)")
     parser.set_defaults(func=run)
 
 
@@ -33,6 +37,10 @@ def run(args) -> int:
     config = LocalizerConfig.preset(
         args.preset, num_keypoints=args.num_keypoints, match_threshold=args.match_threshold, mutual=args.mutual,
         ransac_max_error=args.ransac_max_error, seed=args.seed, refine_iterations=args.refine_iterations,
+        confidence_gate=args.confidence_gate,
     )
-    results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+    try:
+        results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+    except KeyboardInterrupt:  # localize has said what it kept
+        return 130
     return 0 if any(r.success for r in results) else 1
