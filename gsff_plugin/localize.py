@@ -349,7 +349,7 @@ def localize(
         gsff_map = GSFFMap.load(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
     except KeyboardInterrupt:
-        logger.error("interrupted while loading the map, before the first query; nothing was written")
+        logger.error("interrupted before the first query; nothing was written")
         raise
     results: list[LocalizationResult] = []
     try:
