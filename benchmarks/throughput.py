@@ -31,12 +31,13 @@ from pathlib import Path
 import numpy as np
 import torch
 from gsff_plugin.adapters import read_image
-from gsff_plugin.adapters.real_scenes import read_scene
+from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
-from gsff_plugin.localize import LocalizerConfig, localize_image
+from real_scenes import read_scene
 
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.gsff_map import GSFFMap
+from gsff_plugin.pipelines.localize import LocalizerConfig, localize_image
 
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 
@@ -134,7 +135,7 @@ def main() -> None:
         return
     if args.map is None or args.scene is None:
         parser.error("--map and --scene are needed (or --refine-points)")
-    gsff_map = GSFFMap.load(args.map, with_tracks=False)
+    gsff_map = read_map(args.map, with_tracks=False)
     scene = read_scene(args.scene)
     print(f"{args.map}: {len(gsff_map)} points; torch threads {torch.get_num_threads()}; "
           f"load average at start {os.getloadavg()[0]:.1f}\n")

@@ -7,7 +7,8 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "localize", help="localize query images against a map (hloc results + per-query statistics)",
         description="Match query keypoints to a GSFF map and estimate poses with pycolmap. Writes RESULTS "
-                    "(hloc format, world-to-camera), RESULTS_stats.jsonl and RESULTS_summary.json.",
+                    "(hloc format, world-to-camera), RESULTS_stats.jsonl and RESULTS_summary.json, line by line "
+                    "as queries finish; a pose below the confidence gate is a failure (low_confidence).",
     )
     parser.add_argument("--map", required=True, help="map folder written by `gsff build`")
     parser.add_argument("--queries", required=True, help="hloc query list with intrinsics: name MODEL w h params...")
@@ -33,5 +34,8 @@ def run(args) -> int:
     from .options import config_arguments
 
     config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))
-    results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+    try:
+        results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+    except KeyboardInterrupt:  # localize has said what it kept
+        return 130
     return 0 if any(r.success for r in results) else 1

@@ -1,8 +1,9 @@
 """Command-line flags generated from the settings dataclasses (``BuildConfig``, ``LocalizerConfig``).
 
-Each field gives one flag ``--field-name`` (or its metadata's ``flag``) whose default is None, meaning the
-preset's value; the type comes from the field's default, the help from the metadata's ``help`` plus the field's
-default, the choices from the metadata's ``choices`` (a callable is a registry, asked when the parser is made).
+Each field gives one flag ``--field-name`` (or its metadata's ``flag``; a bool also ``--no-field-name``) whose
+default is None, meaning the preset's value; the type comes from the field's default, the help from the
+metadata's ``help`` plus the field's default, the choices from the metadata's ``choices`` (a callable is a
+registry, asked when the parser is made).
 A subcommand adds its generated flags in ``add_settings(parser)``, which ``gsff`` runs only for the subcommand
 being run (the registries import torch; ``gsff --help`` stays fast).
 """
@@ -25,7 +26,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_class: type, sk
         text = f"{meta.get('help', field.name)} (default {field.default})".replace("%", "%%")
         flag = meta.get("flag", "--" + field.name.replace("_", "-"))
         if isinstance(field.default, bool):
-            group.add_argument(flag, dest=field.name, action="store_true", default=None, help=text)
+            group.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
             group.add_argument(flag, dest=field.name, type=type(field.default), default=None, help=text,
                                choices=list(choices() if callable(choices) else choices) if choices else None)
