@@ -22,6 +22,11 @@ from gsff_plugin.views import View
 
 from .points_init import knn_distances
 
+MIN_POINT_SHARE = 0.6
+"""Below it the Gaussians are likely in another frame (measured shares: module docstring)."""
+MIN_VISIBLE_SHARE = 0.5
+"""Below it the Gaussians are likely in another frame (measured shares: module docstring)."""
+
 
 @dataclass(frozen=True)
 class AlignmentReport:
@@ -96,16 +101,19 @@ def check_alignment(
     reconstruction_or_views: pycolmap.Reconstruction | list[View],
     points_xyz: np.ndarray | None = None,
     radius_factor: float = 3.0,
-    min_share: float = 0.2,
+    min_point_share: float = MIN_POINT_SHARE,
+    min_visible_share: float = MIN_VISIBLE_SHARE,
     min_depth: float = 0.2,
     max_points: int = 500,
     max_gaussians: int = 100_000,
     seed: int = 0,
+    warn: bool = True,
 ) -> AlignmentReport:
     """Compare Gaussian centres with the points3D and cameras (see the module docstring).
 
     Points come from ``points_xyz (P,3)`` if given, else from the reconstruction. ``likely_misaligned`` is set
-    (and a warning logged) when a share is below ``min_share``.
+    (and, with ``warn``, a warning logged) when ``point_share < min_point_share`` or ``visible_share <
+    min_visible_share``.
     """
     rng = np.random.default_rng(seed)
     means = gaussians.means.detach().cpu().double()
@@ -129,9 +137,10 @@ def check_alignment(
         point_share=point_share,
         radius=radius,
         visible_share=visible_share,
-        likely_misaligned=visible_share < min_share or (point_share is not None and point_share < min_share),
+        likely_misaligned=visible_share < min_visible_share
+        or (point_share is not None and point_share < min_point_share),
     )
-    if report.likely_misaligned:
+    if report.likely_misaligned and warn:
         logger.warning(
             "The Gaussians and the COLMAP model look like different frames: %s. Train the 3DGS on this "
             "COLMAP model, or, for a nerfstudio export, load it with its dataparser_transforms.json.",

@@ -20,6 +20,7 @@ from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCam
 from gsff_plugin.views import View, scale_intrinsics, working_size
 
 from .atomic import atomic_folder
+from .colmap_files import check_binary_model
 
 # Model name -> indices of (k1, k2, p1, p2) in the camera's params (None: that coefficient is 0).
 _DISTORTION_PARAMS = {
@@ -49,7 +50,8 @@ def pinhole_and_distortion(camera: pycolmap.Camera) -> tuple[np.ndarray, tuple[f
 
 
 def read_reconstruction(colmap_dir: str | Path) -> pycolmap.Reconstruction:
-    """A COLMAP model (binary or text) from a folder; InputFileError if the folder holds no model."""
+    """A COLMAP model (binary or text) from a folder; InputFileError if the folder holds no model or a binary
+    file whose record counts its size cannot hold (``colmap_files``: checked before pycolmap reads it)."""
     colmap_dir = Path(colmap_dir)
     if not any((colmap_dir / f"images.{ext}").is_file() for ext in ("bin", "txt")):
         hint = [
@@ -60,6 +62,7 @@ def read_reconstruction(colmap_dir: str | Path) -> pycolmap.Reconstruction:
             f"{colmap_dir}: no COLMAP model here (no images.bin or images.txt); expected the folder "
             "that holds cameras, images and points3D (.bin or .txt)" + (f", e.g. {hint[0]}" if hint else "")
         )
+    check_binary_model(colmap_dir)
     try:
         return pycolmap.Reconstruction(str(colmap_dir))
     except (ValueError, RuntimeError) as error:

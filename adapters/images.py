@@ -10,6 +10,8 @@ COLMAP at +0.5: the matrices handed to OpenCV have their principal point moved b
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -17,15 +19,75 @@ import numpy as np
 import torch
 
 from gsff_plugin.errors import InputFileError
+from gsff_plugin.progress import progress
 from gsff_plugin.views import View
+
+PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+"""The IEND chunk every complete PNG ends with."""
+
+
+def truncation(data: bytes) -> str | None:
+    """Why the bytes of a JPEG or PNG file are cut short (OpenCV decodes those silently as grey), else None.
+
+    JPEG: the last end-of-image marker (FF D9) must follow the last start-of-scan (FF DA; entropy-coded data
+    never holds either, a thumbnail's pair comes earlier); PNG: the file must end with its IEND chunk.
+    """
+    if data.startswith(b"\xff\xd8") and data.rfind(b"\xff\xd9") < data.rfind(b"\xff\xda"):
+        return "a truncated JPEG (no end-of-image marker after its last scan)"
+    if data.startswith(b"\x89PNG") and not data.endswith(PNG_END):
+        return "a truncated PNG (it does not end with the IEND chunk)"
+    return None
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """(H,W,3) uint8 RGB of an image file as stored (EXIF orientation ignored, like COLMAP)."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+    """(H,W,3) uint8 RGB of an image file as stored (EXIF orientation ignored, like COLMAP).
+
+    InputFileError for a missing, empty, truncated (``truncation``) or undecodable file.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as error:
+        raise InputFileError(f"{path}: cannot read the image ({error.strerror})") from None
+    reason = "an empty file" if not data else truncation(data)
+    image = None if reason else cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    )
     if image is None:
-        raise InputFileError(f"{path}: cannot read the image (missing, unreadable or not an image file)")
+        raise InputFileError(
+            f"{path}: cannot decode the image ({reason or 'not an image file OpenCV reads'}); copy or export "
+            "it again"
+        )
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def check_size(view: View, width: int, height: int) -> None:
+    """InputFileError when a ``width x height`` image has another aspect ratio than ``view``'s camera."""
+    reference = view.source_size or (view.width, view.height)
+    if abs(width * reference[1] - height * reference[0]) > 0.01 * width * reference[1]:
+        raise InputFileError(
+            f"{view.image_path}: image is {width}x{height} but its camera is {reference[0]}x{reference[1]} "
+            "(different aspect ratio): wrong images folder, or images rotated (EXIF orientation)?"
+        )
+
+
+def check_images(views: Sequence[View], threads: int = 4) -> None:
+    """Decode every view's image (``read_rgb``) and check its size (``check_size``), before a build's work.
+
+    One InputFileError listing every bad image (at most 10 named). Decoding runs in ``threads`` threads.
+    """
+    def problem(view: View) -> str | None:
+        try:
+            image = read_rgb(view.image_path)
+            check_size(view, image.shape[1], image.shape[0])
+        except InputFileError as error:
+            return str(error)
+        return None
+
+    with ThreadPoolExecutor(threads) as pool:
+        found = [p for p in progress(pool.map(problem, views), "checking images", len(views), "image") if p]
+    if found:
+        more = f"; and {len(found) - 10} more" if len(found) > 10 else ""
+        raise InputFileError(f"{len(found)} of {len(views)} training images are bad: " + "; ".join(found[:10]) + more)
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:
@@ -42,12 +104,7 @@ def load_image(view: View) -> torch.Tensor:
     """(3, view.height, view.width) float32 RGB in [0, 1] matching ``view.K`` (see the module docstring)."""
     image = read_rgb(view.image_path)
     height, width = image.shape[:2]
-    reference = view.source_size or (view.width, view.height)
-    if abs(width * reference[1] - height * reference[0]) > 0.01 * width * reference[1]:
-        raise InputFileError(
-            f"{view.image_path}: image is {width}x{height} but its camera is {reference[0]}x{reference[1]} "
-            "(different aspect ratio): wrong images folder, or images rotated (EXIF orientation)?"
-        )
+    check_size(view, width, height)
     if (width, height) != (view.width, view.height):
         image = cv2.resize(image, (view.width, view.height), interpolation=cv2.INTER_AREA)
     if view.distortion:

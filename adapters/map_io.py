@@ -26,10 +26,11 @@ import numpy as np
 import pycolmap
 
 from .. import __version__, logger
-from ..errors import MapFormatError, OutputExistsError
+from ..errors import MapFormatError
 from ..gsff_map import GSFFMap, Observations
 from ..views import View
 from .atomic import atomic_folder
+from .outputs import check_output
 
 FORMAT_VERSION = 1
 SPARSE_DIR = "sparse"
@@ -148,7 +149,8 @@ def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -
 
     The map needs ``views`` and ``observations`` with at least one observation per point (every point3D gets
     a track). An existing ``out_dir`` is an error unless ``overwrite`` (then only a map folder or an empty
-    folder is replaced). A failure leaves neither ``out_dir`` nor a temporary behind. Returns ``out_dir``.
+    folder is replaced: ``outputs.check_output``). A failure leaves neither ``out_dir`` nor a temporary behind.
+    Returns ``out_dir``.
     """
     out_dir = Path(out_dir)
     obs = gsff_map.observations
@@ -161,10 +163,7 @@ def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -
             f"(first ids {gsff_map.point_ids[rows[:5]].tolist()}); "
             "drop points whose weight set is empty before export"
         )
-    if overwrite and out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / BUILD_FILE).is_file():
-        raise OutputExistsError(
-            f"{out_dir} exists and is not a map folder (no {BUILD_FILE}); refusing to replace it"
-        )
+    check_output(out_dir, overwrite, marker=BUILD_FILE, kind="map folder")
     record = json.dumps(_build_record(gsff_map), indent=2, default=_json_default) + "\n"
     kp_index, view_entries = _keypoint_indices(obs, len(gsff_map.views))
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:

@@ -41,9 +41,10 @@ _BASE_FIELDS = [
 
 
 def read_ply_data(path: str | Path) -> plyfile.PlyData:
-    """The PLY header and data (memory-mapped where possible); InputFileError if unreadable or truncated."""
+    """The PLY header and data (memory-mapped where possible); InputFileError if unreadable, truncated, or
+    longer than its header declares (``check_declared_size``)."""
     try:
-        return plyfile.PlyData.read(str(path))
+        ply = plyfile.PlyData.read(str(path))
     except plyfile.PlyParseError as error:
         raise InputFileError(
             f"{path}: truncated or corrupt PLY file ({error}); expected a complete 3DGS PLY in the Inria "
@@ -51,6 +52,42 @@ def read_ply_data(path: str | Path) -> plyfile.PlyData:
         ) from error
     except (OSError, ValueError) as error:
         raise InputFileError(f"{path}: cannot read as a PLY file ({error})") from error
+    check_declared_size(path, ply)
+    return ply
+
+
+def _data_start(path: Path) -> int:
+    """Byte offset of the data: just after the header's ``end_header`` line."""
+    with path.open("rb") as handle:
+        head = handle.read(1 << 20)
+    end = head.index(b"end_header") + len(b"end_header")
+    return end + (2 if head[end : end + 2] == b"\r\n" else 1)
+
+
+def check_declared_size(path: str | Path, ply: plyfile.PlyData) -> None:
+    """InputFileError when data follows the elements the header declares (a header that under-counts its
+    vertices would silently lose the rest). Binary: the file size against header + count x row size (not
+    checked for elements with list properties); ASCII: the number of non-empty data lines."""
+    path = Path(path)
+    elements = list(ply.elements)
+    if ply.text:
+        with path.open("rb") as handle:
+            handle.seek(_data_start(path))
+            extra = sum(1 for line in handle if line.strip()) - sum(e.count for e in elements)
+        unit = "lines"
+    else:
+        if any(isinstance(p, plyfile.PlyListProperty) for e in elements for p in e.properties):
+            return
+        rows = [sum(np.dtype(p.val_dtype).itemsize for p in e.properties) for e in elements]
+        declared = _data_start(path) + sum(e.count * row for e, row in zip(elements, rows, strict=True))
+        extra = path.stat().st_size - declared
+        unit = "bytes" + (f", about {extra // rows[-1]} more rows" if rows and rows[-1] else "")
+    if extra > 0:
+        counts = ", ".join(f"{e.count} {e.name}" for e in elements)
+        raise InputFileError(
+            f"{path}: {extra} {unit} of data after the {counts} its header declares: the header under-counts "
+            "its elements (a broken export or a concatenated file); re-export the 3DGS"
+        )
 
 
 def is_nerfstudio_ply(ply: plyfile.PlyData) -> bool:
@@ -87,6 +124,8 @@ def gaussians_from_ply(ply: plyfile.PlyData, path: str | Path) -> Gaussians:
         )
 
     n = len(vertex)
+    if n == 0:
+        raise InputFileError(f"{path}: the PLY holds 0 vertices, so no Gaussians; export the trained 3DGS again")
     base = {name: i for i, name in enumerate(_BASE_FIELDS)}
     table = torch.from_numpy(_float32_columns(vertex, _BASE_FIELDS + rest_names))
 

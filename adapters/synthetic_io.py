@@ -9,7 +9,7 @@ Layout of the folder (written atomically: a temporary folder beside it, renamed 
     queries_with_intrinsics.txt   hloc query list: ``query/0000.png PINHOLE w h fx fy cx cy``
     gt/                           COLMAP binary model with every view (training and queries) and the points3D
     queries_gt.txt                hloc results format: ``name qw qx qy qz tx ty tz`` (world-to-camera)
-    synthetic.json                how it was made: preset, seed, counts, query kinds
+    synthetic.json                how it was made: preset, seed, counts, query kinds (``SCENE_MARKER``)
 """
 
 from __future__ import annotations
@@ -30,7 +30,11 @@ from gsff_plugin.synthetic.scene import SyntheticScene
 from .atomic import atomic_folder
 from .colmap import write_colmap_model
 from .hloc_io import write_query_list, write_results
+from .outputs import check_output
 from .ply import write_ply
+
+SCENE_MARKER = "synthetic.json"
+"""The file that makes a folder a synthetic scene (the only kind of folder ``overwrite`` replaces)."""
 
 
 def write_png(path: Path, image: torch.Tensor) -> None:
@@ -57,10 +61,11 @@ def _description(scene: SyntheticScene) -> dict:
 
 def write_scene(scene: SyntheticScene, out_dir: str | Path, overwrite: bool = False) -> Path:
     """Write ``scene`` (rendered: ``make_scene(..., render=True)``) into ``out_dir`` (see the module
-    docstring); an existing ``out_dir`` raises OutputExistsError unless ``overwrite``. Returns ``out_dir``."""
+    docstring); an existing ``out_dir`` raises OutputExistsError unless ``overwrite``, and ``overwrite`` replaces
+    only an earlier scene (``SCENE_MARKER``) or an empty folder (``outputs.check_output``). Returns ``out_dir``."""
     if scene.train_images is None or scene.query_images is None:
         raise InvalidConfigError("write_scene needs the images: make the scene with render=True")
-    out_dir = Path(out_dir)
+    out_dir = check_output(out_dir, overwrite, marker=SCENE_MARKER, kind="synthetic scene folder")
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
         for view, image in zip(
             scene.train_views + scene.query_views, scene.train_images + scene.query_images, strict=True
@@ -80,5 +85,5 @@ def write_scene(scene: SyntheticScene, out_dir: str | Path, overwrite: bool = Fa
         ]
         write_query_list(tmp / "queries_with_intrinsics.txt", queries)
         write_results(tmp / "queries_gt.txt", {v.name: v.cam_from_world for v in scene.query_views})
-        (tmp / "synthetic.json").write_text(json.dumps(_description(scene), indent=1) + "\n", encoding="utf-8")
+        (tmp / SCENE_MARKER).write_text(json.dumps(_description(scene), indent=1) + "\n", encoding="utf-8")
     return out_dir

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,12 +21,20 @@ import torch
 from . import __version__, logger
 from .config import BuildConfig
 from .devices import resolve_device
-from .errors import InputFileError, OutputExistsError
+from .errors import FrameMismatchError, InvalidConfigError
 from .features import Extractor, get_extractor
+from .features.base import MIN_IMAGE_SIZE
+from .gaussians import Gaussians
 from .gsff_map import GSFFMap, Observations
 from .registration import LoadImageFn, register_descriptors
 from .sampling import Selection, select_map_gaussians
 from .views import View
+
+if TYPE_CHECKING:
+    from .adapters import AlignmentReport
+
+SMALL_MAP_SHARE = 0.05
+"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why."""
 
 
 def map_from_selection(
@@ -82,32 +92,27 @@ def build_map(
     device: str = "auto",
     overwrite: bool = False,
     config: BuildConfig | None = None,
+    transforms: str | Path | None = None,
     **config_overrides,
 ) -> GSFFMap:
     """Build a map and write it to ``out_dir``; returns the in-memory map.
 
     ``config`` (or the preset named by ``method`` with ``config_overrides`` such as ``tau``, ``beta``,
-    ``anchors``, ``seed``, ``extractor``, ``max_size``) sets the method; ``device`` is auto | cpu | cuda.
-    Every input is checked before any heavy work: the images must exist and be readable, the output folder
-    must not exist (unless ``overwrite``), the Gaussians must be valid and in the COLMAP frame.
+    ``anchors``, ``seed``, ``extractor``, ``max_size``, ``allow_misaligned``) sets the method; ``device`` is
+    auto | cpu | cuda; ``transforms``: nerfstudio's dataparser_transforms.json for a splatfacto PLY.
+    Every input and the output are checked before any heavy work (``check_inputs``); ``overwrite`` replaces
+    only a previous map folder (one holding ``build.json``), never an input or anything else.
     """
-    from .adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
+    from .adapters import load_image
     from .adapters.map_io import write_map
 
     start = time.perf_counter()
     config = config or BuildConfig.preset(method, **{k: v for k, v in config_overrides.items() if v is not None})
     device = resolve_device(device)
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise OutputExistsError(f"{out_dir} already exists: choose another --out or pass --overwrite")
     logger.info("building a %s map with %s", "SplitGS-Loc" if config.method == "split" else "PlugGS-Loc", config)
-
-    reconstruction = read_reconstruction(colmap_dir)
-    views = load_views(colmap_dir, images_dir, max_size=config.max_size)
-    check_readable(views)
-    gaussians = load_gaussians(gaussians_path).to(device)
-    points_xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
-    alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None)
+    views, gaussians, alignment = check_inputs(
+        colmap_dir, images_dir, gaussians_path, out_dir, config, device, overwrite, transforms
+    )
     extractor = get_extractor(config.extractor, device)
     input_seconds = time.perf_counter() - start
 
@@ -121,12 +126,17 @@ def build_map(
     gsff_map.stats.update(
         inputs={
             "colmap_dir": str(colmap_dir), "images_dir": str(images_dir), "gaussians": str(gaussians_path),
+            "transforms": None if transforms is None else str(transforms),
             "sha256": input_hashes(colmap_dir, gaussians_path),
         },
         alignment=dataclasses.asdict(alignment),
         timings=timings,
         total_seconds=mapping_seconds,
     )
+    note = small_map_note(gsff_map.stats["counts"], config)
+    if note:
+        logger.warning("%s", note)
+        gsff_map.stats["small_map"] = note
     write_map(gsff_map, out_dir, overwrite=overwrite)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
@@ -135,14 +145,67 @@ def build_map(
     return gsff_map
 
 
-def check_readable(views: list[View]) -> None:
-    """Raise one InputFileError listing the view images that no decoder can open (before any heavy work)."""
-    import cv2
+def check_inputs(
+    colmap_dir: str | Path,
+    images_dir: str | Path,
+    gaussians_path: str | Path,
+    out_dir: str | Path,
+    config: BuildConfig,
+    device: str,
+    overwrite: bool = False,
+    transforms: str | Path | None = None,
+) -> tuple[list[View], Gaussians, AlignmentReport]:
+    """Everything ``build_map`` checks before the heavy work: ``(views, Gaussians on device, alignment)``.
 
-    unreadable = [str(v.image_path) for v in views if not cv2.haveImageReader(str(v.image_path))]
-    if unreadable:
-        shown = ", ".join(unreadable[:10]) + (f" and {len(unreadable) - 10} more" if len(unreadable) > 10 else "")
-        raise InputFileError(f"{len(unreadable)} training images cannot be decoded: {shown}")
+    In order: the output (``adapters.outputs.check_output``: writable, legal names, not an input, only a map
+    folder replaced), the COLMAP files' sizes and model, every training image decoded at its camera's size,
+    the Gaussians, and their frame (FrameMismatchError unless ``config.allow_misaligned``).
+    """
+    from .adapters import check_alignment, load_gaussians, load_views, read_reconstruction
+    from .adapters.images import check_images
+    from .adapters.map_io import BUILD_FILE
+    from .adapters.outputs import check_output
+
+    inputs = [
+        ("3DGS file (--gaussians)", gaussians_path), ("COLMAP folder (--colmap)", colmap_dir),
+        ("images folder (--images)", images_dir), ("nerfstudio transforms (--transforms)", transforms),
+    ]
+    check_output(out_dir, overwrite, marker=BUILD_FILE, inputs=inputs, kind="map folder")
+    reconstruction = read_reconstruction(colmap_dir)
+    views = load_views(colmap_dir, images_dir, max_size=config.max_size)
+    small = min(views, key=lambda v: min(v.width, v.height), default=None)
+    if small is not None and min(small.width, small.height) < MIN_IMAGE_SIZE:
+        needed = math.ceil(config.max_size * MIN_IMAGE_SIZE / min(small.width, small.height))
+        raise InvalidConfigError(
+            f"max_size = {config.max_size}: view {small.name} is {small.width}x{small.height} px at that size, "
+            f"below the {MIN_IMAGE_SIZE} px a side the extractors describe; use --max-size {needed} or more"
+        )
+    check_images(views)
+    gaussians = load_gaussians(gaussians_path, transforms=transforms).to(device)
+    points_xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None,
+                                warn=config.allow_misaligned)
+    if alignment.likely_misaligned and not config.allow_misaligned:
+        raise FrameMismatchError(
+            f"{gaussians_path} and the COLMAP model {colmap_dir} look like different coordinate frames: "
+            f"{alignment.summary()}. Train the 3DGS on this COLMAP model (for a nerfstudio export pass its "
+            "--transforms dataparser_transforms.json), or pass --allow-misaligned to build anyway"
+        )
+    return views, gaussians, alignment
+
+
+def small_map_note(counts: dict[str, int], config: BuildConfig) -> str | None:
+    """Why a map is far smaller than asked (``SMALL_MAP_SHARE``), from the selection's counts; else None."""
+    expected = min(config.anchors, counts["input"])
+    if counts["selected"] >= SMALL_MAP_SHARE * expected:
+        return None
+    children = f", {counts['valid']} of their {counts['children']} split children" if counts["children"] else ""
+    return (
+        f"the map has only {counts['selected']} points for {config.anchors} anchors: {counts['after_prefilter']} "
+        f"of the {counts['input']} Gaussians reach a composition weight >= tau = {config.tau} in some view"
+        f"{children}, {counts['valid']} with a non-empty weight set; Gaussians far larger than the scene or "
+        "a few occluding the views leave little to sample (check the 3DGS's scales, or lower tau)"
+    )
 
 
 def input_hashes(colmap_dir: str | Path, gaussians_path: str | Path) -> dict[str, str]:

@@ -14,12 +14,17 @@ from typing import Any
 
 from .errors import InvalidConfigError
 from .features import DEFAULT_EXTRACTOR
+from .features.base import MIN_IMAGE_SIZE
 from .registration import SAMPLE_AT
 from .splitting import check_beta
 
 METHODS = ("split", "plug")
 PLUG_ANCHORS = 16384
 """STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
+MIN_MAX_SIZE = 2 * MIN_IMAGE_SIZE
+"""Smallest working resolution (longest edge, px) a build accepts: the extractors describe images of at least
+MIN_IMAGE_SIZE px a side (measured: 24 px works at 4:3, 16 px fails), which this keeps up to a 2:1 aspect;
+``build.check_inputs`` checks each view's short side."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,8 @@ class BuildConfig:
       Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
       (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
       whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
+    - ``allow_misaligned``: build even when ``adapters.check_alignment`` finds the Gaussians likely in another
+      frame than the COLMAP model (by default that stops the build); recorded in ``build.json``.
     """
 
     method: str = "split"
@@ -50,6 +57,7 @@ class BuildConfig:
     extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
     sample_at: str = "auto"
+    allow_misaligned: bool = False
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -61,6 +69,13 @@ class BuildConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InvalidConfigError(f"{name} = {value!r} must be a positive integer")
+        if self.max_size < MIN_MAX_SIZE:
+            raise InvalidConfigError(
+                f"max_size = {self.max_size} px is too small to rasterize and describe the views; use at least "
+                f"{MIN_MAX_SIZE} (the default is 640)"
+            )
+        if not isinstance(self.allow_misaligned, bool):
+            raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise InvalidConfigError(f"seed = {self.seed!r} must be an integer")
         if self.sample_at not in ("auto", *SAMPLE_AT):
@@ -93,7 +108,8 @@ class BuildConfig:
         return BuildConfig(**values)
 
     def __str__(self) -> str:
-        return "\n".join(f"{f.name:>10}: {getattr(self, f.name)}" for f in fields(self))
+        width = max(len(f.name) for f in fields(self))
+        return "\n".join(f"{f.name:>{width}}: {getattr(self, f.name)}" for f in fields(self))
 
 
 PRESETS: dict[str, BuildConfig] = {

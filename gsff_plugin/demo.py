@@ -1,11 +1,16 @@
 """The built-in demo: a synthetic scene -> SplitGS-Loc map -> localized queries -> errors, on the CPU.
 
 Every file it writes is what a real user has or gets: the scene folder (COLMAP model, images, 3DGS PLY, query
-list, ground truth), the map folder and the hloc results with their statistics.
+list, ground truth), the map folder and the hloc results with their statistics. The output folder holds
+``DEMO_MARKER`` (``{"complete": false}`` until the run ends): only such a folder is replaced with
+``overwrite``, and an unfinished one (a killed run) is replaced without it. A run that fails in a folder it
+created removes that folder, so a rerun never refuses.
 """
 
 from __future__ import annotations
 
+import json
+import shutil
 import time
 from pathlib import Path
 
@@ -13,6 +18,16 @@ from . import logger
 
 DEMO_PRESET = "demo"
 """The tiny room at the working resolution of real maps (640x480, 100k Gaussians): about 1-2 minutes on 2 cores."""
+DEMO_MARKER = "gsff_demo.json"
+"""The file that makes a folder a demo's output folder."""
+
+
+def _unfinished(out_dir: Path) -> bool:
+    """True when ``out_dir`` holds the marker of a demo run that did not end."""
+    try:
+        return json.loads((out_dir / DEMO_MARKER).read_text(encoding="utf-8")).get("complete") is False
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, method: str = "split",
@@ -20,8 +35,33 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     """Run the whole pipeline on a synthetic scene in ``out_dir``; returns the eval summary plus map facts.
 
     ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses. ``scene``:
-    an already made ``SyntheticScene`` to use instead of ``make_scene(preset, seed)``.
+    an already made ``SyntheticScene`` to use instead of ``make_scene(preset, seed)``. The device and
+    ``out_dir`` are checked first (an existing ``out_dir`` must be empty, or an earlier demo's with
+    ``overwrite``; see the module docstring).
     """
+    from .adapters.atomic import atomic_write_text
+    from .adapters.outputs import check_output
+    from .devices import resolve_device
+
+    out_dir = Path(out_dir)
+    device = resolve_device(device)
+    replace = overwrite or _unfinished(out_dir) or (out_dir.is_dir() and not any(out_dir.iterdir()))
+    check_output(out_dir, replace, marker=DEMO_MARKER, kind="demo folder")
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out_dir / DEMO_MARKER, json.dumps({"complete": False}) + "\n")
+    try:
+        summary = _run(out_dir, preset, seed, method, device, replace, scene)
+    except BaseException:
+        if created:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+    atomic_write_text(out_dir / DEMO_MARKER, json.dumps({"complete": True}) + "\n")
+    return summary
+
+
+def _run(out_dir: Path, preset: str, seed: int, method: str, device: str, overwrite: bool, scene) -> dict:
+    """The demo's four steps in ``out_dir`` (checked by ``run_demo``)."""
     from .adapters import read_results
     from .adapters.atomic import atomic_write_text
     from .adapters.synthetic_io import write_scene
@@ -30,8 +70,6 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     from .localize import localize
     from .synthetic import make_scene
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     scene_dir, map_dir, results_path = out_dir / "scene", out_dir / "map", out_dir / "results.txt"
     seconds = {}
 

@@ -43,3 +43,8 @@ class InvalidViewError(GSFFError, ValueError):
 
 class ExtractorError(GSFFError, ValueError):
     """An unknown feature extractor name, or an extractor whose weights are missing from the installation."""
+
+
+class OutputPathError(GSFFError, ValueError):
+    """An output path that cannot be written: an unwritable or missing parent, a name too long, a dangling link,
+    a path under a regular file, or a path that is, holds or lies inside one of the run's inputs."""

@@ -262,3 +262,60 @@ def test_write_colmap_model_shares_equal_cameras(tmp_path):
     assert reconstruction.num_cameras() == 2 and reconstruction.num_points3D() == 0
     cameras = [reconstruction.cameras[reconstruction.find_image_with_name(v.name).camera_id] for v in views]
     assert [c.params[0] for c in cameras] == [100.0, 100.0, 120.0]
+
+
+@pytest.fixture
+def snowmiku_model(tmp_path):
+    """A copy of the snowmiku binary model (97 images, 25,784 points3D) to damage."""
+    import shutil
+
+    if not SNOWMIKU_COLMAP.is_dir():
+        pytest.skip(f"{SNOWMIKU_COLMAP} is absent")
+    shutil.copytree(SNOWMIKU_COLMAP / "sparse", tmp_path / "sparse")
+    return tmp_path / "sparse"
+
+
+def _damage(path: Path, how: str) -> None:
+    data = bytearray(path.read_bytes())
+    if how == "empty":
+        data = bytearray()
+    elif how == "cut":
+        data = data[: len(data) - 10]
+    elif how == "half":
+        data = data[: len(data) // 2]
+    elif how == "huge_count":
+        data[:8] = struct.pack("<Q", 1 << 40)
+    elif how == "huge_track":  # the first point's track length (after id, xyz, rgb, error)
+        data[8 + 43 : 8 + 51] = struct.pack("<Q", 1 << 50)
+    elif how == "trailing":
+        data += b"\0" * 5
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "name, how, match",
+    [
+        ("points3D.bin", "empty", "0 bytes, too short"),
+        ("points3D.bin", "cut", "announces 25784 points3D, but record 25783"),
+        ("points3D.bin", "huge_count", "announces 1099511627776 points3D, but record 25784"),
+        ("points3D.bin", "huge_track", "record 0 .point with a track of 1125899906842624 elements"),
+        ("images.bin", "half", "announces 97 images"),
+        ("images.bin", "trailing", "5 bytes after the 97 images"),
+        ("cameras.bin", "half", "announces 1 cameras, but record 0"),
+        ("cameras.bin", "empty", "0 bytes"),
+    ],
+)
+def test_corrupt_binary_model_files_are_named_before_pycolmap_reads_them(snowmiku_model, name, how, match):
+    _damage(snowmiku_model / name, how)
+    with pytest.raises(InputFileError, match=rf"{name}: .*{match}") as error:
+        read_reconstruction(snowmiku_model)
+    assert "undistort" not in str(error.value)
+
+
+@needs_snowmiku
+def test_binary_model_record_counts_match_pycolmap():
+    from gsff_plugin.adapters.colmap_files import check_binary_file
+
+    reconstruction = pycolmap.Reconstruction(str(SNOWMIKU_COLMAP / "sparse"))
+    counts = [check_binary_file(SNOWMIKU_COLMAP / "sparse" / f) for f in ("cameras.bin", "images.bin", "points3D.bin")]
+    assert counts == [reconstruction.num_cameras(), reconstruction.num_images(), reconstruction.num_points3D()]

@@ -274,3 +274,23 @@ def test_unknown_empty_missing_and_mismatched_files(tmp_path):
     plyfile.PlyData([plyfile.PlyElement.describe(cloud, "vertex")]).write(str(tmp_path / "cloud.ply"))
     with pytest.raises(InputFileError, match=r"cloud.ply: PLY vertex element lacks the 3DGS properties"):
         load_gaussians(tmp_path / "cloud.ply")
+
+
+def test_a_ply_with_no_vertices_is_an_input_error(tmp_path):
+    write_ply(tmp_path / "none.ply", random_gaussians(0, 1))
+    with pytest.raises(InputFileError, match=r"none.ply: the PLY holds 0 vertices"):
+        load_gaussians(tmp_path / "none.ply")
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_a_header_that_under_counts_its_vertices_is_an_input_error(tmp_path, text):
+    gaussians = random_gaussians(10, 1)
+    write_ply(tmp_path / "full.ply", gaussians)
+    vertex = plyfile.PlyData.read(str(tmp_path / "full.ply"))["vertex"]
+    plyfile.PlyData([vertex], text=text).write(str(tmp_path / "g.ply"))
+    assert len(load_gaussians(tmp_path / "g.ply")) == 10  # the complete file reads
+    data = (tmp_path / "g.ply").read_bytes()
+    (tmp_path / "g.ply").write_bytes(data.replace(b"element vertex 10\n", b"element vertex 7\n", 1))
+    unit = "3 lines" if text else f"{3 * 4 * len(vertex.properties)} bytes, about 3 more rows"
+    with pytest.raises(InputFileError, match=rf"g.ply: {unit} of data after the 7 vertex its header declares"):
+        load_gaussians(tmp_path / "g.ply")

@@ -33,9 +33,11 @@ def test_failed_file_write_keeps_old_file_and_no_temporary(tmp_path, error):
 
 
 def test_folder_write_renames_into_place(tmp_path):
+    from gsff_plugin.adapters.atomic import OWNER_FILE
+
     target = tmp_path / "map"
     with atomic_folder(target) as tmp:
-        assert tmp.is_dir() and not any(tmp.iterdir()) and not target.exists()
+        assert tmp.is_dir() and [p.name for p in tmp.iterdir()] == [OWNER_FILE] and not target.exists()
         (tmp / "x.txt").write_text("1")
         (tmp / "sub").mkdir()
         (tmp / "sub" / "y.txt").write_text("2")
@@ -92,3 +94,80 @@ def test_failed_folder_write_leaves_nothing_behind(tmp_path, error, overwrite):
     else:
         assert not target.exists()
     assert [p.name for p in tmp_path.iterdir()] == (["map"] if overwrite else [])
+
+
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_a_legal_245_character_name_has_a_legal_temporary(tmp_path, kind):
+    target = tmp_path / ("m" * 245)
+    if kind == "file":
+        atomic_write_text(target, "x")
+        assert target.read_text() == "x"
+    else:
+        with atomic_folder(target) as tmp:
+            assert len(tmp.name.encode()) <= 255
+            (tmp / "x").write_text("1")
+        assert (target / "x").read_text() == "1"
+    assert [p.name for p in tmp_path.iterdir()] == [target.name]
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_temporaries_of_a_killed_write_are_removed_or_reported(tmp_path, caplog):
+    import json
+    import socket
+
+    from gsff_plugin.adapters.atomic import OWNER_FILE
+
+    from gsff_plugin import logger
+
+    target = tmp_path / "map"
+    stale = tmp_path / ".map.0123456789ab.tmp"  # a folder of a killed process of this host: removed
+    stale.mkdir()
+    (stale / "half.h5").write_text("h")
+    (stale / OWNER_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": _dead_pid()}))
+    foreign = tmp_path / ".map.ba9876543210.tmp"  # no owner file (a file temporary): reported, kept
+    foreign.write_text("f")
+    unrelated = tmp_path / ".other.0123456789ab.tmp"
+    unrelated.mkdir()
+    logger.addHandler(caplog.handler)
+    try:
+        with atomic_folder(target) as tmp:
+            (tmp / "x").write_text("1")
+    finally:
+        logger.removeHandler(caplog.handler)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["map", foreign.name, unrelated.name])
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and str(foreign) in warnings[0] and "delete" in warnings[0]
+
+
+def test_a_temporary_of_a_running_process_is_left_alone(tmp_path):
+    import json
+    import os
+    import socket
+
+    from gsff_plugin.adapters.atomic import OWNER_FILE
+
+    running = tmp_path / ".map.0123456789ab.tmp"
+    running.mkdir()
+    (running / OWNER_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+    with atomic_folder(tmp_path / "map") as tmp:
+        (tmp / "x").write_text("1")
+    assert running.is_dir() and (tmp_path / "map" / "x").is_file()
+    assert not (tmp_path / "map" / OWNER_FILE).exists()
+
+
+def test_a_folder_never_replaces_a_file(tmp_path):
+    target = tmp_path / "map"
+    target.write_text("user data")
+    entered = False
+    with pytest.raises(OutputExistsError, match="is a file"):
+        with atomic_folder(target, overwrite=True):
+            entered = True
+    assert not entered and target.read_text() == "user data"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -149,3 +150,271 @@ def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, t
     existing = demo_run[0] / "map"
     with pytest.raises(OutputExistsError, match="--overwrite"):
         build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", existing, device="cpu")
+
+
+@pytest.fixture
+def scene_copy(demo_run, tmp_path):
+    """A writable copy of the demo scene in tmp_path/scene (files hard-linked: replacing one never touches the
+    session's scene; the COLMAP folder is copied)."""
+    import os
+
+    source, scene = demo_run[0] / "scene", tmp_path / "scene"
+    shutil.copytree(source, scene, copy_function=os.link, ignore=shutil.ignore_patterns("sparse"))
+    shutil.copytree(source / "sparse", scene / "sparse")
+    return scene
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """``gsff_plugin.build`` with its heavy work replaced by an AssertionError."""
+    import gsff_plugin.build as build
+
+    def fail(*args, **kwargs):
+        raise AssertionError("heavy work started before the inputs and the output were checked")
+
+    monkeypatch.setattr(build, "select_map_gaussians", fail)
+    return build
+
+
+def _build(build, scene, out, **kwargs):
+    return build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, device="cpu", **kwargs)
+
+
+@pytest.mark.parametrize("target, reason", [
+    ("gaussians.ply", "is the 3DGS file"),
+    ("sparse", "is the COLMAP folder"),
+    ("images", "is the images folder"),
+    ("images/train", "lies inside the images folder"),
+    ("sparse/map", "lies inside the COLMAP folder"),
+    (".", "holds the 3DGS file"),
+])
+def test_an_output_on_an_input_is_refused_before_work(scene_copy, no_work, target, reason):
+    from gsff_plugin.errors import GSFFError
+
+    before = sorted(p.relative_to(scene_copy) for p in scene_copy.rglob("*"))
+    with pytest.raises(GSFFError, match=reason):
+        _build(no_work, scene_copy, scene_copy / target, overwrite=True)
+    assert sorted(p.relative_to(scene_copy) for p in scene_copy.rglob("*")) == before
+
+
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_overwrite_replaces_only_a_map_folder(scene_copy, tmp_path, no_work, kind):
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_text("the user's notes")
+        match = "is a file, not a map folder"
+    else:
+        out.mkdir()
+        (out / "notes.txt").write_text("the user's notes")
+        match = "not a map folder .no build.json"
+    with pytest.raises(OutputExistsError, match=match):
+        _build(no_work, scene_copy, out, overwrite=True)
+    assert (out if kind == "file" else out / "notes.txt").read_text() == "the user's notes"
+
+
+@pytest.mark.parametrize("case, match", [
+    ("dangling", "symbolic link to .*does not exist"),
+    ("under_file", "is a file, not a folder, so nothing can be created under it"),
+    ("unwritable", "cannot create anything in /proc"),
+    ("too_long", "longer than the 255 bytes"),
+])
+def test_output_problems_are_found_before_work(scene_copy, tmp_path, no_work, case, match):
+    from gsff_plugin.errors import OutputPathError
+
+    out = {"dangling": tmp_path / "link", "under_file": tmp_path / "notes.txt" / "map",
+           "unwritable": Path("/proc/gsff-map"), "too_long": tmp_path / ("m" * 256)}[case]
+    if case == "dangling":
+        out.symlink_to(tmp_path / "nowhere")
+    if case == "under_file":
+        out.parent.write_text("n")
+    with pytest.raises(OutputPathError, match=match):
+        _build(no_work, scene_copy, out)
+
+
+def test_a_killed_builds_temporary_is_removed_and_a_foreign_one_reported(scene_copy, tmp_path, no_work, caplog):
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from gsff_plugin import logger
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    killed = tmp_path / ".map.0123456789ab.tmp"
+    (killed / "sparse").mkdir(parents=True)
+    (killed / ".gsff-owner.json").write_text(json.dumps({"host": socket.gethostname(), "pid": child.pid}))
+    foreign = tmp_path / ".map.abcdefabcdef.tmp"
+    foreign.mkdir()
+    logger.addHandler(caplog.handler)
+    try:
+        with pytest.raises(AssertionError, match="heavy work"):
+            _build(no_work, scene_copy, tmp_path / "map")
+    finally:
+        logger.removeHandler(caplog.handler)
+    assert not killed.exists() and foreign.is_dir()
+    assert any(str(foreign) in r.getMessage() and r.levelname == "WARNING" for r in caplog.records)
+    assert os.path.basename(str(killed)) not in " ".join(r.getMessage() for r in caplog.records
+                                                          if r.levelname == "WARNING")
+
+
+def _cut(path, keep):
+    data = path.read_bytes()
+    path.write_bytes(data[: keep if keep >= 0 else len(data) + keep])
+
+
+@pytest.mark.parametrize("damage", ["truncated_png", "truncated_jpeg", "aspect", "empty"])
+def test_images_are_decoded_at_their_cameras_size_before_any_work(scene_copy, no_work, damage):
+    import cv2
+
+    victim = scene_copy / "images" / "train" / "0003.png"
+    image = cv2.imread(str(victim))
+    victim.unlink()  # a hard link: the session's scene keeps its file
+    if damage == "truncated_png":
+        victim.write_bytes(cv2.imencode(".png", image)[1].tobytes())
+        _cut(victim, -5000)
+    elif damage == "truncated_jpeg":
+        victim.write_bytes(cv2.imencode(".jpg", image)[1].tobytes())  # content decides, not the name
+        _cut(victim, 3 * victim.stat().st_size // 4)
+    elif damage == "aspect":
+        cv2.imwrite(str(victim), cv2.resize(image, (image.shape[1], image.shape[0] // 2)))
+    else:
+        victim.write_bytes(b"")
+    match = {"truncated_png": "truncated PNG", "truncated_jpeg": "truncated JPEG", "aspect": "aspect ratio",
+             "empty": "empty file"}[damage]
+    with pytest.raises(InputFileError, match=f"0003.png.*{match}"):
+        _build(no_work, scene_copy, scene_copy.parent / "map")
+
+
+@pytest.mark.parametrize("change", ["scale 10", "scale 1.3", "shift 0.3", "focal 1e9"])
+def test_misaligned_gaussians_stop_the_build_unless_allowed(scene_copy, no_work, change):
+    import pycolmap
+    from gsff_plugin.adapters import load_gaussians, similarity_transform, write_ply
+
+    if change == "focal 1e9":
+        rec = pycolmap.Reconstruction(scene_copy / "sparse")
+        for camera in rec.cameras.values():
+            camera.params = [1e9, 1e9, *camera.params[2:]]
+        rec.write(scene_copy / "sparse")
+    else:
+        gaussians = load_gaussians(scene_copy / "gaussians.ply")
+        scale, shift = (float(change.split()[1]), 0.0) if change.startswith("scale") else (1.0, 0.3)
+        (scene_copy / "gaussians.ply").unlink()
+        write_ply(scene_copy / "gaussians.ply", similarity_transform(gaussians, scale, np.eye(3), [shift, 0, 0]))
+    with pytest.raises(FrameMismatchError, match="different coordinate frames.*--allow-misaligned"):
+        _build(no_work, scene_copy, scene_copy.parent / "map")
+    with pytest.raises(AssertionError, match="heavy work"):  # allowed: the build goes on
+        _build(no_work, scene_copy, scene_copy.parent / "map", allow_misaligned=True)
+
+
+def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no_work):
+    from gsff_plugin.errors import InvalidConfigError
+
+    with pytest.raises(InvalidConfigError, match="max_size = 8 px is too small.*at least 32"):
+        _build(no_work, scene_copy, scene_copy.parent / "map", max_size=8)
+    if not torch.cuda.is_available():
+        with pytest.raises(InvalidConfigError, match="--device cuda"):
+            no_work.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
+                              scene_copy.parent / "map", device="cuda")
+
+
+def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
+    import math
+
+    from gsff_plugin.adapters import load_gaussians, write_ply
+
+    from gsff_plugin import logger
+    from gsff_plugin.build import build_map
+
+    gaussians = load_gaussians(scene_copy / "gaussians.ply")
+    gaussians.log_scales = gaussians.log_scales + math.log(30.0)  # blobs far larger than the room's details
+    (scene_copy / "gaussians.ply").unlink()
+    write_ply(scene_copy / "gaussians.ply", gaussians)
+    logger.addHandler(caplog.handler)
+    try:
+        gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
+                             tmp_path / "map", device="cpu", method="plug", anchors=2048, extractor="aliked-t16",
+                             max_size=320)
+    finally:
+        logger.removeHandler(caplog.handler)
+    record = json.loads((tmp_path / "map" / "build.json").read_text())
+    counts, note = record["stats"]["counts"], record["stats"]["small_map"]
+    assert counts["selected"] == len(gsff_map) < 0.05 * 2048
+    assert f"only {len(gsff_map)} points for 2048 anchors" in note
+    assert f"{counts['after_prefilter']} of the {counts['input']} Gaussians reach" in note
+    assert any(r.levelname == "WARNING" and r.getMessage() == note for r in caplog.records)
+    assert record["config"]["allow_misaligned"] is False and record["stats"]["alignment"]["likely_misaligned"] is False
+
+
+def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_path, monkeypatch):
+    import re
+
+    from gsff_plugin.adapters import load_gaussians, similarity_transform, write_ply
+
+    import gsff_plugin.build as build
+    from gsff_plugin.cli import build_parser, main
+
+    rotation = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    translation, scale = np.array([0.1, -0.2, 0.3]), 0.5
+    ns = similarity_transform(load_gaussians(scene_copy / "gaussians.ply"), scale, rotation, scale * translation)
+    write_ply(tmp_path / "ns" / "splat.ply", ns)
+    ply = (tmp_path / "ns" / "splat.ply").read_bytes().replace(b"ply\n", b"ply\ncomment Generated by Nerstudio\n", 1)
+    (tmp_path / "ns" / "splat.ply").write_bytes(ply)
+    transforms = tmp_path / "transforms.json"
+    transforms.write_text(json.dumps({"transform": np.c_[rotation, translation].tolist(), "scale": scale}))
+    args = ["build", "--colmap", str(scene_copy / "sparse"), "--images", str(scene_copy / "images"),
+            "--gaussians", str(tmp_path / "ns" / "splat.ply"), "--out", str(tmp_path / "map"), "--device", "cpu"]
+
+    with pytest.raises(InputFileError) as error:
+        build.build_map(*[args[i] for i in (2, 4, 6, 8)], device="cpu")
+    options = set(re.findall(r"--[a-z][a-z-]+", str(error.value)))
+    known = {o for a in build_parser()._subparsers._group_actions[0].choices["build"]._actions
+             for o in a.option_strings}
+    assert options and options <= known  # the message only names options gsff build has
+
+    captured = {}
+
+    class Stop(Exception):
+        pass
+
+    def stop(gaussians, views, config):
+        captured["means"] = gaussians.means
+        raise Stop
+
+    monkeypatch.setattr(build, "select_map_gaussians", stop)
+    with pytest.raises(Stop):
+        main([*args, "--transforms", str(transforms)])
+    original = load_gaussians(scene_copy / "gaussians.ply").means
+    assert torch.allclose(captured["means"], original, atol=1e-4)
+
+
+def test_demo_checks_the_device_and_its_folder_first_and_leaves_nothing_on_failure(demo_run, demo_scene, tmp_path):
+    from gsff_plugin.demo import run_demo
+    from gsff_plugin.errors import GSFFError
+
+    if not torch.cuda.is_available():
+        with pytest.raises(GSFFError, match="--device cuda"):
+            run_demo(tmp_path / "demo", device="cuda", scene=demo_scene)
+        assert not (tmp_path / "demo").exists()
+    with pytest.raises(OutputExistsError, match="--overwrite") as error:  # an earlier, complete demo
+        run_demo(demo_run[0], device="cpu", scene=demo_scene)
+    assert "overwrite=True" not in str(error.value)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("n")
+    with pytest.raises(OutputExistsError, match="not a demo folder"):
+        run_demo(tmp_path / "mine", device="cpu", overwrite=True, scene=demo_scene)
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
+
+
+def test_demo_failure_in_a_new_folder_removes_it(demo_scene, tmp_path, monkeypatch):
+    import gsff_plugin.build as build
+    from gsff_plugin.demo import run_demo
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build, "select_map_gaussians", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_demo(tmp_path / "demo", device="cpu", scene=demo_scene)
+    assert list(tmp_path.iterdir()) == []

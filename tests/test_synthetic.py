@@ -15,7 +15,7 @@ from gsff_plugin.adapters import load_views, read_ply, read_query_list, read_res
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.cli import main
-from gsff_plugin.errors import InvalidConfigError
+from gsff_plugin.errors import InvalidConfigError, OutputExistsError
 from gsff_plugin.gaussians import SH_C0, Gaussians
 from gsff_plugin.synthetic import ArtefactConfig, get_preset, make_scene, surface_gaussians
 from gsff_plugin.synthetic.artefacts import KINDS
@@ -433,6 +433,43 @@ def test_same_seed_same_files_other_seed_other_files(tmp_path):
         )
         == 2
     )
+
+
+SYNTH_SMALL = ["--num-train", "2", "--num-query", "1", "--size", "64", "48", "--num-gaussians", "3000"]
+
+
+@pytest.mark.parametrize("kind", ["file", "folder"])
+def test_synth_overwrite_replaces_only_an_earlier_scene(tmp_path, monkeypatch, kind):
+    import gsff_plugin.synthetic as synthetic
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the scene was made before the output was checked")
+
+    out = tmp_path / "out"
+    if kind == "file":
+        out.write_text("the user's notes")
+    else:
+        out.mkdir()
+        (out / "notes.txt").write_text("the user's notes")
+    monkeypatch.setattr(synthetic, "make_scene", no_render)
+    assert main(["synth", "--out", str(out), "--overwrite", *SYNTH_SMALL]) == 2
+    assert (out if kind == "file" else out / "notes.txt").read_text() == "the user's notes"
+    with pytest.raises(OutputExistsError, match="not a synthetic scene folder"):
+        write_scene(make_scene("tiny", num_train=2, num_query=1, size=(64, 48), num_gaussians=3000), out,
+                    overwrite=True)
+    assert (out if kind == "file" else out / "notes.txt").read_text() == "the user's notes"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_synth_with_cuda_but_no_gpu_stops_before_rendering(tmp_path, monkeypatch):
+    import gsff_plugin.synthetic as synthetic
+
+    def no_render(*args, **kwargs):
+        raise AssertionError("the scene was made before the device was checked")
+
+    monkeypatch.setattr(synthetic, "make_scene", no_render)
+    assert main(["synth", "--out", str(tmp_path / "s"), "--device", "cuda", *SYNTH_SMALL]) == 2
+    assert not (tmp_path / "s").exists()
 
 
 def test_presets_have_their_scales():

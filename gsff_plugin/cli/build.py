@@ -13,6 +13,8 @@ def register(subparsers) -> None:
     parser.add_argument("--colmap", required=True, help="COLMAP model folder (cameras, images, points3D)")
     parser.add_argument("--images", required=True, help="folder the COLMAP image names are relative to")
     parser.add_argument("--gaussians", required=True, help="3DGS: Inria PLY, gsplat checkpoint or nerfstudio PLY")
+    parser.add_argument("--transforms", help="nerfstudio's dataparser_transforms.json for a splatfacto PLY "
+                        "(default: the one beside the PLY)")
     parser.add_argument("--out", required=True, help="map folder to write (must not exist unless --overwrite)")
     parser.add_argument("--method", default="split", choices=["split", "plug", "split-fast", "plug-fast"],
                         help="split = SplitGS-Loc (default), plug = PlugGS-Loc")
@@ -28,7 +30,12 @@ def register(subparsers) -> None:
     parser.add_argument("--sample-at", choices=["auto", "centre", "argmax"],
                         help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
                              "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
+    parser.add_argument("--allow-misaligned", action="store_true", default=None,
+                        help="build even when the Gaussians look like another frame than the COLMAP model "
+                             "(recorded in build.json; by default that stops the build)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a previous map folder (one holding build.json); never an input or another "
+                             "file or folder")
     parser.set_defaults(func=run)
 
 
@@ -38,6 +45,7 @@ def run(args) -> int:
     build_map(
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
-        anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
+        anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at, transforms=args.transforms,
+        allow_misaligned=args.allow_misaligned,
     )
     return 0

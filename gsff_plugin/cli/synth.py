@@ -34,20 +34,20 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--no-artefacts", action="store_true", help="only clean surface Gaussians")
     parser.add_argument("--device", default="cpu", help="where to render: cpu | cuda (default cpu)")
-    parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace OUT if it is an earlier synthetic scene (holds synthetic.json)")
     parser.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     from .. import logger
-    from ..adapters.synthetic_io import write_scene
-    from ..errors import OutputExistsError
+    from ..adapters.outputs import check_output
+    from ..adapters.synthetic_io import SCENE_MARKER, write_scene
+    from ..devices import resolve_device
     from ..synthetic import make_scene
 
-    if Path(args.out).exists() and not args.overwrite:
-        raise OutputExistsError(f"{args.out} already exists; choose another --out or pass --overwrite")
+    device = resolve_device(args.device)
+    check_output(args.out, args.overwrite, marker=SCENE_MARKER, kind="synthetic scene folder")
 
     logger.info("making the %r scene (seed %d) and rendering its views", args.preset, args.seed)
     scene = make_scene(
@@ -59,7 +59,7 @@ def run(args) -> int:
         num_gaussians=args.num_gaussians,
         texture_images=args.texture_images,
         artefacts=not args.no_artefacts,
-        device=args.device,
+        device=device,
     )
     out = write_scene(scene, args.out, overwrite=args.overwrite)
     logger.info(
