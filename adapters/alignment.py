@@ -6,6 +6,15 @@ case: a nerfstudio export read without its dataparser_transforms.json):
   ``radius_factor`` times the points' median nearest-neighbour distance;
 - ``visible_share``: of (a seeded sample of) the Gaussians, those in front of (camera z > ``min_depth``, world
   units) and projecting inside at least one camera.
+
+Thresholds (``MIN_POINT_SHARE`` 0.75, ``MIN_VISIBLE_SHARE`` 0.4), from the shares measured on correct inputs
+(snowmiku_colmap with gaussians_fit.ply 0.954 / 1.000; points-initialised Gaussians of snowmiku 1.000 / 1.000 and
+lund_door 0.974 / 1.000; synthetic tiny, demo, indoor, outdoor 1.000 / 0.827, 0.825, 0.962, 0.821) and on the same
+inputs moved: scaled by 10, 1.3, 1/1.3 or 0.1 about the origin, point share <= 0.154 (demo, 1/1.3); shifted
+0.3 m along x, y or z, point share <= 0.534 (demo, y) on the metric indoor scenes and snowmiku (lund_door:
+0.222-0.790, a 0.3 shift there is 1.6 detection radii; outdoor: 1.000, the shift is below its 0.35 m radius, too
+small to see for this check); cameras with a focal length of 1e9, visible share 0.000. The point threshold sits
+mid-way between 0.954 and 0.534 (margins 0.20 and 0.22), the visible one between 0.821 and 0.
 """
 
 from __future__ import annotations
@@ -22,9 +31,9 @@ from gsff_plugin.views import View
 
 from .points_init import knn_distances
 
-MIN_POINT_SHARE = 0.6
+MIN_POINT_SHARE = 0.75
 """Below it the Gaussians are likely in another frame (measured shares: module docstring)."""
-MIN_VISIBLE_SHARE = 0.5
+MIN_VISIBLE_SHARE = 0.4
 """Below it the Gaussians are likely in another frame (measured shares: module docstring)."""
 
 

@@ -30,6 +30,10 @@ OWNER_FILE = ".gsff-owner.json"
 """In a temporary folder while it is written: ``{"host": ..., "pid": ...}`` of the writing process."""
 
 
+_REPORTED: set[Path] = set()
+"""Leftover temporaries already reported by this process."""
+
+
 def _stem(name: str) -> str:
     """``name``, or its first bytes plus ``~`` and 8 hex digits of its SHA-256 when longer than the cap."""
     encoded = name.encode("utf-8", "surrogateescape")
@@ -70,8 +74,9 @@ def sweep_temporaries(path: str | Path) -> list[Path]:
     """Deal with the temporaries an earlier, killed write of ``path`` left beside it (before new work).
 
     A temporary folder whose owner process has died on this host is removed (logged); any other leftover
-    (a file, a moved-aside ``.old`` folder, a folder of another host) is reported once, with its path, for
-    the user to delete. A temporary of a process that still runs is left alone. Returns the paths left.
+    (a file, a moved-aside ``.old`` folder, a folder of another host) is reported (once per process), with its
+    path, for the user to delete. A temporary of a process that still runs is left alone. Returns the paths
+    left.
     """
     path = Path(path)
     pattern = re.compile(rf"\.{re.escape(_stem(path.name))}\.[0-9a-f]{{12}}\.(tmp|old)")
@@ -87,10 +92,12 @@ def sweep_temporaries(path: str | Path) -> list[Path]:
             logger.info("removed %s, left by an earlier write of %s that was killed", candidate, path)
         elif alive is None:
             left.append(candidate)
-    if left:
+    new = [p for p in left if p not in _REPORTED]
+    _REPORTED.update(new)
+    if new:
         logger.warning(
             "%d temporaries of an earlier, interrupted write of %s are left beside it: %s; delete them "
-            "if no other process is writing %s", len(left), path, ", ".join(str(p) for p in left), path.name,
+            "if no other process is writing %s", len(new), path, ", ".join(str(p) for p in new), path.name,
         )
     return left
 

@@ -34,7 +34,9 @@ if TYPE_CHECKING:
     from .adapters import AlignmentReport
 
 SMALL_MAP_SHARE = 0.05
-"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why."""
+"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why. Measured
+on the demo scene: 57,290 points for 32,768 anchors (split, 640 px) and 2,048 for 2,048 (plug, 64 px); with every
+Gaussian 30 times larger, 37 for 2,048 (38 of 108,579 reach tau)."""
 
 
 def map_from_selection(

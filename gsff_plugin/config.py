@@ -43,8 +43,7 @@ class BuildConfig:
       Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
       (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
       whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
-    - ``allow_misaligned``: build even when ``adapters.check_alignment`` finds the Gaussians likely in another
-      frame than the COLMAP model (by default that stops the build); recorded in ``build.json``.
+    - ``allow_misaligned``: build even when ``adapters.check_alignment`` finds the Gaussians in another frame.
     """
 
     method: str = "split"

@@ -327,7 +327,7 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     from gsff_plugin import logger
     from gsff_plugin.build import build_map
 
-    gaussians = load_gaussians(scene_copy / "gaussians.ply")
+    gaussians = load_gaussians(scene_copy / "gaussians.ply")[::20]
     gaussians.log_scales = gaussians.log_scales + math.log(30.0)  # blobs far larger than the room's details
     (scene_copy / "gaussians.ply").unlink()
     write_ply(scene_copy / "gaussians.ply", gaussians)
@@ -335,7 +335,7 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     try:
         gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
                              tmp_path / "map", device="cpu", method="plug", anchors=2048, extractor="aliked-t16",
-                             max_size=320)
+                             max_size=64)
     finally:
         logger.removeHandler(caplog.handler)
     record = json.loads((tmp_path / "map" / "build.json").read_text())
