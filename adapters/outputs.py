@@ -42,8 +42,8 @@ def _check_names(path: Path, existing: Path, option: str) -> None:
         size = len(name.encode("utf-8", "surrogateescape"))
         if size > limit or "\0" in name:
             raise OutputPathError(
-                f"{option} {path}: the name {name[:40]!r}... is {size} bytes, longer than the {limit} bytes "
-                f"the file system allows; choose a shorter {option}"
+                f"{option}: the name {name[:40]!r}... is {size} bytes, longer than the {limit} bytes the file "
+                f"system allows (in {existing}); choose a shorter {option}"
             )
 
 
@@ -59,6 +59,7 @@ def _check_writable(folder: Path, path: Path, option: str) -> None:
 
 
 def _check_inputs(path: Path, inputs: Iterable[tuple[str, str | Path]], option: str) -> None:
+    """OutputPathError when ``path`` (resolved: links followed) is, lies inside or holds one of ``inputs``."""
     resolved = path.resolve()
     for label, value in inputs:
         if value is None:
@@ -107,7 +108,7 @@ def check_output(
             f"{option} {path}: {existing} is a file, not a folder, so nothing can be created under it; "
             f"choose another {option}"
         )
-    _check_inputs(absolute, inputs, option)
+    _check_inputs(path, inputs, option)
     if path.exists():
         if not overwrite:
             raise OutputExistsError(
