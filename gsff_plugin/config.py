@@ -14,6 +14,7 @@ from typing import Any
 
 from .errors import InvalidConfigError
 from .features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
+from .features.base import MIN_IMAGE_SIZE
 from .raster.weights import BACKENDS
 from .registration import SAMPLE_AT
 from .splitting import check_beta
@@ -21,6 +22,10 @@ from .splitting import check_beta
 METHODS = ("split", "plug")
 PLUG_ANCHORS = 16384
 """STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
+MIN_MAX_SIZE = 2 * MIN_IMAGE_SIZE
+"""Smallest working resolution (longest edge, px) a build accepts: the extractors describe images of at least
+MIN_IMAGE_SIZE px a side (measured: 24 px works at 4:3, 16 px fails), which this keeps up to a 2:1 aspect;
+``build.check_inputs`` checks each view's short side."""
 
 
 def check_integers(config: Any, low: dict[str, int | None]) -> None:
@@ -63,6 +68,9 @@ class BuildConfig:
     precision: str = field(default="float32", metadata={
         "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
                 "faster, but 10 % above float32's snowmiku error, docs/THROUGHPUT.md)", "choices": PRECISIONS})
+    allow_misaligned: bool = field(default=False, metadata={
+        "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
+                "build.json; by default that stops the build)"})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -71,6 +79,13 @@ class BuildConfig:
             raise InvalidConfigError(f"tau = {self.tau} is outside (0, 1]; the paper uses 0.1")
         check_beta(self.beta)
         check_integers(self, {"anchors": 1, "k": 1, "max_size": 1, "seed": None})
+        if self.max_size < MIN_MAX_SIZE:
+            raise InvalidConfigError(
+                f"max_size = {self.max_size} px is too small to rasterize and describe the views; use at least "
+                f"{MIN_MAX_SIZE} (the default is 640)"
+            )
+        if not isinstance(self.allow_misaligned, bool):
+            raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
         if self.sample_at not in ("auto", *SAMPLE_AT):
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
@@ -103,7 +118,8 @@ class BuildConfig:
         return BuildConfig(**values)
 
     def __str__(self) -> str:
-        return "\n".join(f"{f.name:>10}: {getattr(self, f.name)}" for f in fields(self))
+        width = max(len(f.name) for f in fields(self))
+        return "\n".join(f"{f.name:>{width}}: {getattr(self, f.name)}" for f in fields(self))
 
 
 PRESETS: dict[str, BuildConfig] = {

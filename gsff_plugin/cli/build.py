@@ -13,9 +13,13 @@ def register(subparsers) -> None:
     parser.add_argument("--colmap", required=True, help="COLMAP model folder (cameras, images, points3D)")
     parser.add_argument("--images", required=True, help="folder the COLMAP image names are relative to")
     parser.add_argument("--gaussians", required=True, help="3DGS: Inria PLY, gsplat checkpoint or nerfstudio PLY")
+    parser.add_argument("--transforms", help="nerfstudio's dataparser_transforms.json for a splatfacto PLY "
+                        "(default: the one beside the PLY)")
     parser.add_argument("--out", required=True, help="map folder to write (must not exist unless --overwrite)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a previous map folder (one holding build.json); never an input or another "
+                             "file or folder")
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
@@ -35,5 +39,6 @@ def run(args) -> int:
     from .options import config_arguments
 
     build_map(args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
-              overwrite=args.overwrite, **config_arguments(args, BuildConfig))
+              overwrite=args.overwrite, transforms=args.transforms,
+              **config_arguments(args, BuildConfig))
     return 0

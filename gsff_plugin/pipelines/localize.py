@@ -53,8 +53,6 @@ REFERENCE_EDGE = 640
 MIN_MATCHES = 4
 LOW_CONFIDENCE = "low_confidence"
 """The failure reason of a pose the confidence gate does not pass (its failed tests are in ``doubts``)."""
-JPEG_TAIL = 4096
-"""Bytes at the end of a JPEG searched for its end-of-image marker (a truncated file has none)."""
 REFINE_MIN_TRIALS = 100
 """RANSAC trials of a refinement round: its correspondences are mostly inliers, so few trials reach the confidence."""
 REFINE_MIN_INLIERS = 50
@@ -404,20 +402,12 @@ def _localize_query(gsff_map: GSFFMap, path: Path, camera, config: LocalizerConf
 
 
 def read_query_image(path: Path) -> torch.Tensor:
-    """(3,H,W) float [0,1] of a query image; a missing, empty, truncated file or a folder is an InputFileError."""
+    """(3,H,W) float [0,1] of a query image; a missing, empty, truncated file or a folder is an InputFileError
+    (``adapters.images.read_rgb`` finds the empty and truncated ones)."""
     if path.is_dir():
         raise InputFileError(f"{path}: a folder, not an image; list image files in the queries")
     if not path.is_file():
         raise InputFileError(f"{path}: cannot read the image (missing); check --images and the query name")
-    size = path.stat().st_size
-    if size == 0:
-        raise InputFileError(f"{path}: cannot read the image (empty file)")
-    with open(path, "rb") as file:
-        head = file.read(2)
-        file.seek(max(0, size - JPEG_TAIL))
-        tail = file.read()
-    if head == b"\xff\xd8" and b"\xff\xd9" not in tail:  # JPEG with no end-of-image marker
-        raise InputFileError(f"{path}: truncated JPEG (no end-of-image marker); copy the image again")
     return read_image(path)
 
 
