@@ -177,23 +177,67 @@ def aggregate_hits(
 
 
 def aggregate_weights(
-    gaussians: Gaussians, views: Sequence[View], tau: float = 0.1, backend: str = "auto"
+    gaussians: Gaussians,
+    views: Sequence[View],
+    tau: float = 0.1,
+    backend: str = "auto",
+    view_ids: Sequence[int] | None = None,
 ) -> WeightSets:
     """Rasterize every view (``raster.view_max_weights``) and aggregate the hits.
 
-    View ids are the positions in ``views``; the sets are built on the Gaussians' device.
+    View ids are the positions in ``views``; the sets are built on the Gaussians' device. ``view_ids``: only
+    these views (one chunk of a distributed build, merged with ``merge_weight_sets``); default all.
     """
     from . import raster
 
+    chosen = range(len(views)) if view_ids is None else [int(v) for v in view_ids]
+
     def hits_per_view() -> Iterable[tuple[int, ViewHits]]:
-        bar = progress(views, desc="weight aggregation", total=len(views), unit="view")
-        for view_id, view in enumerate(bar):
+        for view_id in progress(chosen, desc="weight aggregation", total=len(chosen), unit="view"):
+            view = views[view_id]
             hits = raster.view_max_weights(
                 gaussians, view.K, view.cam_from_world, view.width, view.height, tau=tau, backend=backend
             )
             yield view_id, hits
 
     return aggregate_hits(len(gaussians), hits_per_view(), device=gaussians.device)
+
+
+def merge_weight_sets(parts: Sequence[WeightSets]) -> WeightSets:
+    """The weight sets of the union of the parts' views: the sets of the same N Gaussians aggregated over
+    disjoint chunks of views (``aggregate_weights(..., view_ids=chunk)``), merged on the first part's device.
+
+    Equal to aggregating all the views at once: each Gaussian's entries sorted by view id, and psi recomputed
+    from a float64 sum of the float32 weights, which is exact (so independent of the order) up to 2^29 * tau
+    views per Gaussian (tau: the smallest weight; 3e7 views at tau = 0.1).
+    """
+    if not parts:
+        raise ValueError("merge_weight_sets: no parts to merge")
+    if len({len(part) for part in parts}) != 1:
+        raise ValueError("merge_weight_sets: the parts hold different numbers of Gaussians; merge sets of one scene")
+    device = parts[0].device
+    parts = [part.to(device) for part in parts]
+    num_gaussians = len(parts[0])
+    rows = torch.cat([part.rows() for part in parts])
+    view_ids = torch.cat([part.view_ids for part in parts])
+    pixel_dtype = torch.int64 if any(part.pixels.dtype == torch.int64 for part in parts) else torch.int32
+    key = rows * (int(view_ids.max()) + 1 if view_ids.numel() else 1) + view_ids.long()
+    order = torch.argsort(key)
+    if order.numel() > 1 and bool((key[order][1:] == key[order][:-1]).any()):
+        raise ValueError("merge_weight_sets: a view occurs in two parts; aggregate disjoint chunks of views")
+    counts = torch.stack([part.counts for part in parts]).sum(dim=0)
+    offsets = torch.zeros(num_gaussians + 1, dtype=torch.int64, device=device)
+    torch.cumsum(counts, 0, out=offsets[1:])
+    weights = torch.cat([part.weights for part in parts])[order]
+    sums = torch.zeros(num_gaussians, dtype=torch.float64, device=device).index_add_(0, rows[order], weights.double())
+    return WeightSets(
+        offsets=offsets,
+        view_ids=view_ids[order],
+        weights=weights,
+        pixels=torch.cat([part.pixels.to(pixel_dtype) for part in parts])[order],
+        counts=counts,
+        psi=torch.where(counts > 0, sums / counts.clamp(min=1), 0.0).float(),
+    )
 
 
 def _checked_hits(

@@ -17,11 +17,14 @@ import numpy as np
 import torch
 
 from . import __version__, logger
+from .aggregation import aggregate_weights
 from .config import BuildConfig
 from .devices import resolve_device
 from .errors import InputFileError, OutputExistsError
+from .executors import Executor, make_executor
 from .features import Extractor, get_extractor
 from .gsff_map import GSFFMap, Observations
+from .mapreduce import Aggregator, register_descriptors_on
 from .registration import LoadImageFn, register_descriptors
 from .sampling import Selection, select_map_gaussians
 from .views import View
@@ -35,20 +38,30 @@ def map_from_selection(
     config: dict,
     max_size: int,
     sample_at: str = "auto",
+    executor: Executor | None = None,
+    worker_device: str = "auto",
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
     ``config`` is the JSON-able configuration stored with the map, with ``sample_at`` as used; ``sample_at``:
     where registration samples the features (``registration``; "auto": "centre" if the extractor has dense
     descriptors, else "argmax"); ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
+    ``executor``: run the registration on it (``mapreduce``: its workers make the extractor by name on
+    ``worker_device`` and read the images from the views' paths), else in this process.
     """
     if sample_at == "auto":
         sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
     clock = time.perf_counter()
-    descriptors = register_descriptors(
-        selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
-        means=selection.gaussians.means,
-    )
+    if executor is None:
+        descriptors = register_descriptors(
+            selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
+            means=selection.gaussians.means,
+        )
+    else:
+        descriptors = register_descriptors_on(
+            executor, selection.weight_sets, views, extractor.name, sample_at, selection.gaussians.means,
+            device=worker_device,
+        )
     registration_seconds = time.perf_counter() - clock
     sets = selection.weight_sets.to("cpu")
     return GSFFMap(
@@ -82,6 +95,9 @@ def build_map(
     device: str = "auto",
     overwrite: bool = False,
     config: BuildConfig | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    executor: Executor | None = None,
     **config_overrides,
 ) -> GSFFMap:
     """Build a map and write it to ``out_dir``; returns the in-memory map.
@@ -90,13 +106,16 @@ def build_map(
     ``anchors``, ``seed``, ``extractor``, ``max_size``) sets the method; ``device`` is auto | cpu | cuda.
     Every input is checked before any heavy work: the images must exist and be readable, the output folder
     must not exist (unless ``overwrite``), the Gaussians must be valid and in the COLMAP frame.
+    ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
+    stages as Ray tasks (``executors.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the map
+    is the single-process one (descriptors within float32 rounding).
     """
     from .adapters import check_alignment, load_gaussians, load_image, load_views, read_reconstruction
     from .adapters.map_io import write_map
 
     start = time.perf_counter()
     config = config or BuildConfig.preset(method, **{k: v for k, v in config_overrides.items() if v is not None})
-    device = resolve_device(device)
+    worker_device, device = device, resolve_device(device)
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise OutputExistsError(f"{out_dir} already exists: choose another --out or pass --overwrite")
@@ -109,12 +128,15 @@ def build_map(
     points_xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
     alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None)
     extractor = get_extractor(config.extractor, device)
+    executor = executor or make_executor(workers, ray_address)
     input_seconds = time.perf_counter() - start
 
-    selection = select_map_gaussians(gaussians, views, config)
+    aggregate = aggregate_weights if executor is None else Aggregator(executor, worker_device)
+    selection = select_map_gaussians(gaussians, views, config, aggregate=aggregate)
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device),
-        {**config.to_dict(), "device": device}, config.max_size, sample_at=config.sample_at,
+        {**config.to_dict(), "device": device}, config.max_size, sample_at=config.sample_at, executor=executor,
+        worker_device=worker_device,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start

@@ -225,6 +225,36 @@ def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, 
         result.num_refined_inliers = int(estimate.num_inliers)
 
 
+class QueryLocalizer:
+    """A loaded map and the query images' folder: localizes queries one at a time (``localize`` runs one, or one
+    per Ray actor with ``--workers``). A query that fails is returned with its reason, never raised."""
+
+    def __init__(self, map_dir: str | Path, images_dir: str | Path, config: LocalizerConfig | None = None,
+                 device: str = "auto") -> None:
+        self.config = config or LocalizerConfig()
+        self.device = resolve_device(device)
+        self.map = GSFFMap.load(map_dir, with_tracks=False)
+        if len(self.map) == 0:
+            raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
+        self.images_dir = Path(images_dir)
+
+    def localize(self, name: str, camera) -> LocalizationResult:
+        """The query ``images_dir / name`` taken by ``camera`` (a pycolmap.Camera of the stored image)."""
+        from .adapters.images import read_image
+
+        try:
+            image = read_image(self.images_dir / name)
+        except GSFFError as error:
+            return LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error))
+        try:
+            result = localize_image(self.map, image, camera, self.config, name=name, device=self.device)
+        except GSFFError as error:
+            result = LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error))
+        if not result.success:
+            logger.warning("query %s not localized: %s", name, result.reason)
+        return result
+
+
 def localize(
     map_dir: str | Path,
     queries: str | Path,
@@ -232,36 +262,30 @@ def localize(
     out: str | Path,
     config: LocalizerConfig | None = None,
     device: str = "auto",
+    workers: int | None = None,
+    ray_address: str | None = None,
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
-    ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results."""
+    ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
+
+    ``workers`` (a local Ray) or ``ray_address`` (a running cluster): the queries go to Ray actors that each
+    load the map once (``executors.make_executor``); results and statistics keep the query list's order."""
     from .adapters.atomic import atomic_write_text
     from .adapters.hloc_io import read_query_list, write_results
-    from .adapters.images import read_image
+    from .executors import make_executor
 
     config = config or LocalizerConfig()
-    device = resolve_device(device)
-    gsff_map = GSFFMap.load(map_dir, with_tracks=False)
-    if len(gsff_map) == 0:
-        raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
-    if config.refine_iterations > 0 and not get_extractor(gsff_map.extractor, device).has_dense_descriptors:
-        logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", gsff_map.extractor)
+    localizer = QueryLocalizer(map_dir, images_dir, config, device)
+    executor = make_executor(workers, ray_address)
+    if config.refine_iterations > 0 and not get_extractor(localizer.map.extractor,
+                                                          localizer.device).has_dense_descriptors:
+        logger.info("the map's extractor %s gives no dense descriptors: poses are not refined", localizer.map.extractor)
     query_list = read_query_list(queries)
-    images_dir = Path(images_dir)
-    results = []
-    for name, camera in progress(query_list, desc="localize", unit="query"):
-        try:
-            image = read_image(images_dir / name)
-        except GSFFError as error:
-            results.append(LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error)))
-            continue
-        try:
-            result = localize_image(gsff_map, image, camera, config, name=name, device=device)
-        except GSFFError as error:
-            result = LocalizationResult(name=name, success=False, cam_from_world=None, reason=str(error))
-        results.append(result)
-        if not result.success:
-            logger.warning("query %s not localized: %s", name, result.reason)
+    if executor is None:
+        results = [localizer.localize(name, camera)
+                   for name, camera in progress(query_list, desc="localize", unit="query")]
+    else:
+        results = executor.localize(map_dir, images_dir, query_list, config, device)
 
     out = Path(out)
     write_results(out, {r.name: r.cam_from_world for r in results if r.success})

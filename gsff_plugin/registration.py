@@ -15,6 +15,7 @@ refinement (``localize.LocalizerConfig.refine_iterations``) relies on that.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -41,6 +42,38 @@ def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:
     return exp / torch.zeros_like(row_max).index_add_(0, rows, exp)[rows]
 
 
+@dataclass
+class DescriptorSums:
+    """Partial sums of feature registration over a chunk of views (the map step of a distributed build).
+
+    ``rows (R,) int64``, sorted: the Gaussians the chunk's views describe; ``sums (R, D) float32``: over those
+    views, softmax coefficient (over the whole W_n) times L2-normalised feature. Chunks of disjoint views add
+    (``merge_descriptor_sums``); the descriptors are the normalised totals (``finish_descriptors``).
+    """
+
+    rows: torch.Tensor
+    sums: torch.Tensor
+
+
+def merge_descriptor_sums(parts: Sequence[DescriptorSums]) -> DescriptorSums:
+    """The sums of the union of the parts' (disjoint) views, added in the parts' order."""
+    parts = [part for part in parts if len(part.rows)] or list(parts[:1])
+    if len(parts) == 1:
+        return parts[0]
+    rows = torch.unique(torch.cat([part.rows for part in parts]))
+    sums = torch.zeros(len(rows), parts[0].sums.shape[1], dtype=parts[0].sums.dtype, device=rows.device)
+    for part in parts:
+        sums.index_add_(0, torch.searchsorted(rows, part.rows.to(rows.device)), part.sums.to(rows.device))
+    return DescriptorSums(rows=rows, sums=sums)
+
+
+def finish_descriptors(total: DescriptorSums, num_gaussians: int) -> torch.Tensor:
+    """(M, D) float32 L2-normalised descriptors from the sums over all views (zero rows where no view saw one)."""
+    descriptors = torch.zeros(num_gaussians, total.sums.shape[1], device=total.sums.device)
+    descriptors[total.rows.to(descriptors.device)] = total.sums
+    return F.normalize(descriptors, dim=1)
+
+
 def register_descriptors(
     weight_sets: WeightSets,
     describe_fn: DescribeFn,
@@ -55,6 +88,24 @@ def register_descriptors(
     loaded. ``sample_at`` "argmax" or "centre" (module docstring); "centre" needs ``means (M, 3)``, the
     Gaussians' world centres. The result is on the weight sets' device.
     """
+    total = descriptor_sums(weight_sets, describe_fn, load_image_fn, views, sample_at=sample_at, means=means)
+    return finish_descriptors(total, len(weight_sets))
+
+
+def descriptor_sums(
+    weight_sets: WeightSets,
+    describe_fn: DescribeFn,
+    load_image_fn: LoadImageFn,
+    views: Sequence[View],
+    view_ids: Sequence[int] | None = None,
+    sample_at: str = "argmax",
+    means: torch.Tensor | None = None,
+) -> DescriptorSums:
+    """The registration sums of the views ``view_ids`` (default all): ``register_descriptors``' map step.
+
+    Arguments as ``register_descriptors``; the softmax coefficients come from the whole weight sets, so the
+    sums of disjoint chunks add up to those of all views. The result is on the weight sets' device.
+    """
     if sample_at not in SAMPLE_AT:
         raise ValueError(f"register_descriptors: sample_at must be one of {SAMPLE_AT}, got {sample_at!r}")
     if sample_at == "centre" and (means is None or len(means) != len(weight_sets)):
@@ -64,14 +115,20 @@ def register_descriptors(
     device = weight_sets.device
     rows = weight_sets.rows()
     coefficients = softmax_weights(weight_sets)
-    view_ids = weight_sets.view_ids.long()
-    if int(view_ids.max()) >= len(views):
-        raise ValueError(f"register_descriptors: view id {int(view_ids.max())} but only {len(views)} views given")
-    by_view = torch.argsort(view_ids, stable=True)
-    ends = torch.cumsum(torch.bincount(view_ids, minlength=len(views)), 0).tolist()
+    entry_views = weight_sets.view_ids.long()
+    if int(entry_views.max()) >= len(views):
+        raise ValueError(f"register_descriptors: view id {int(entry_views.max())} but only {len(views)} views given")
+    wanted = torch.ones(len(views), dtype=torch.bool, device=device)
+    if view_ids is not None:
+        wanted[:] = False
+        wanted[torch.as_tensor(list(view_ids), dtype=torch.int64, device=device)] = True
+    chunk = wanted[entry_views].nonzero().squeeze(1)
+    chunk_rows = torch.unique(rows[chunk])
+    by_view = chunk[torch.argsort(entry_views[chunk], stable=True)]
+    ends = torch.cumsum(torch.bincount(entry_views[chunk], minlength=len(views)), 0).tolist()
     used = [v for v in range(len(views)) if ends[v] > (ends[v - 1] if v else 0)]
 
-    descriptors: torch.Tensor | None = None
+    sums = torch.zeros(0, 0, device=device)
     for v in progress(used, desc="feature registration", total=len(used), unit="view"):
         view = views[v]
         entries = by_view[(ends[v - 1] if v else 0) : ends[v]]
@@ -87,7 +144,7 @@ def register_descriptors(
             pixels = weight_sets.pixels[entries].long()
             points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5
         features = F.normalize(describe_fn(image, points).to(device, torch.float32), dim=1)
-        if descriptors is None:
-            descriptors = torch.zeros(len(weight_sets), features.shape[1], device=device)
-        descriptors.index_add_(0, rows[entries], coefficients[entries, None] * features)
-    return F.normalize(descriptors, dim=1)
+        if not sums.numel():
+            sums = torch.zeros(len(chunk_rows), features.shape[1], device=device)
+        sums.index_add_(0, torch.searchsorted(chunk_rows, rows[entries]), coefficients[entries, None] * features)
+    return DescriptorSums(rows=chunk_rows, sums=sums)

@@ -9,7 +9,7 @@ it: pre-filter, (split, re-aggregate,) score, sample.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -22,6 +22,8 @@ from .gaussians import Gaussians
 from .splitting import split_gaussians
 from .views import View
 
+AggregateFn = Callable[..., WeightSets]
+"""(gaussians, views, tau=..., backend=...) -> the weight sets of the Gaussians over the views."""
 KNN_ELEMENT_BUDGET = 2**24
 """Most elements of one anchors x candidates distance block of the kNN (64 MB in float32)."""
 KNN_BLOCK = 256
@@ -157,19 +159,24 @@ class Selection:
     timings: dict[str, float]
 
 
-def select_map_gaussians(gaussians: Gaussians, views: Sequence[View], config: BuildConfig) -> Selection:
+def select_map_gaussians(
+    gaussians: Gaussians, views: Sequence[View], config: BuildConfig, aggregate: AggregateFn = aggregate_weights
+) -> Selection:
     """Pre-filter, (split and re-aggregate,) score and sample the Gaussians of a map (paper, impl. details).
 
     1. pre-filter: aggregate over all views, drop the Gaussians whose W_n is empty;
     2. ``split``: split the survivors, aggregate on the children, score parents by psi-bar, sample
        ``config.anchors`` anchors on parent centres, keep every child of a chosen parent with non-empty W_n;
        ``plug``: aggregate again on the survivors (their clean weight sets), sample on psi.
+
+    ``aggregate``: how the weight sets are aggregated (``aggregation.aggregate_weights`` in this process, or a
+    map-reduce over chunks of views, ``mapreduce.Aggregator``, with the same result).
     """
     device = gaussians.device
     timings = {"split": 0.0, "pre_filter": 0.0, "aggregation": 0.0, "sampling": 0.0}
     clock = _Clock(device)
 
-    prefilter_sets = aggregate_weights(gaussians, views, tau=config.tau, backend=config.backend)
+    prefilter_sets = aggregate(gaussians, views, tau=config.tau, backend=config.backend)
     survivor_ids = (prefilter_sets.counts > 0).nonzero().squeeze(1)
     del prefilter_sets
     survivors = gaussians[survivor_ids]
@@ -184,7 +191,7 @@ def select_map_gaussians(gaussians: Gaussians, views: Sequence[View], config: Bu
     if config.method == "split":
         children, _ = split_gaussians(survivors, config.beta)
         timings["split"] = clock.lap()
-        sets = aggregate_weights(children, views, tau=config.tau, backend=config.backend)
+        sets = aggregate(children, views, tau=config.tau, backend=config.backend)
         timings["aggregation"] = clock.lap()
         scores = parent_scores(sets.psi, len(survivors))
         chosen = sample_salient(survivors.means, scores, config.anchors, config.k, config.seed)
@@ -200,7 +207,7 @@ def select_map_gaussians(gaussians: Gaussians, views: Sequence[View], config: Bu
             timings=timings,
         )
     else:
-        sets = aggregate_weights(survivors, views, tau=config.tau, backend=config.backend)
+        sets = aggregate(survivors, views, tau=config.tau, backend=config.backend)
         timings["aggregation"] = clock.lap()
         valid = sets.counts > 0
         scores = torch.where(valid, sets.psi, 0.0)

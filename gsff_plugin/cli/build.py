@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .common import distributed_options
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -29,6 +31,7 @@ def register(subparsers) -> None:
                         help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
                              "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
+    distributed_options(parser)
     parser.set_defaults(func=run)
 
 
@@ -39,5 +42,6 @@ def run(args) -> int:
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
         anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
+        workers=args.workers, ray_address=args.ray_address,
     )
     return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .common import distributed_options
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -24,6 +26,7 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, help="RANSAC seed (default 0)")
     parser.add_argument("--refine-iterations", type=int,
                         help="rounds of dense refinement after the first pose (default 2; 0 = none; needs DISK)")
+    distributed_options(parser)
     parser.set_defaults(func=run)
 
 
@@ -34,5 +37,6 @@ def run(args) -> int:
         args.preset, num_keypoints=args.num_keypoints, match_threshold=args.match_threshold, mutual=args.mutual,
         ransac_max_error=args.ransac_max_error, seed=args.seed, refine_iterations=args.refine_iterations,
     )
-    results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+    results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device,
+                       workers=args.workers, ray_address=args.ray_address)
     return 0 if any(r.success for r in results) else 1

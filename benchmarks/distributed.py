@@ -1,0 +1,139 @@
+"""Distributed map building: a synthetic outdoor scene (``gsff synth --preset outdoor``) built in this process
+and on a local Ray with 1 and 2 workers; then the reduce's time as the number of views grows.
+
+Prints, per run (each in a process of its own): wall seconds, the peak resident memory of the driver and of each
+Ray worker process (MB), and whether the map equals the single-process one. Then, for 64..4096 views of
+synthetic hits (chunks of 32 views), the seconds of ``merge_weight_sets`` and ``merge_descriptor_sums`` over all
+chunks (what the driver, or the reduce tasks, do). Report ``uptime``'s load average with the numbers.
+
+    python benchmarks/distributed.py                          # the outdoor preset's 1M Gaussians
+    python benchmarks/distributed.py --gaussians 200000 --views 24
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (MB; Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def worker_peaks(ray, num_workers: int) -> dict[int, float]:
+    """Peak resident MB of the Ray worker processes, by pid (probed with small tasks on every worker)."""
+    probe = ray.remote(lambda: (os.getpid(), peak_rss_mb())).options(num_cpus=1)
+    peaks = {}
+    for _ in range(4):
+        peaks.update(ray.get([probe.remote() for _ in range(4 * num_workers)]))
+    return peaks
+
+
+def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
+    """One build (``workers`` 0: no Ray), in a process of its own so that its peak memory is its own; prints its
+    row, comparing the map with the single-process one in ``work / "map_0"`` when that exists."""
+    from gsff_plugin.build import build_map
+    from gsff_plugin.gsff_map import GSFFMap
+
+    args = (scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", work / f"map_{workers}")
+    if workers:
+        import ray
+
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    clock = time.perf_counter()
+    built = build_map(*args, method=method, device="cpu", overwrite=True, workers=workers or None)
+    seconds = time.perf_counter() - clock
+    peaks = worker_peaks(ray, workers) if workers else {}
+    same = "-"
+    if workers and (work / "map_0").exists():
+        reference = GSFFMap.load(work / "map_0")  # float16 descriptors on disk: compare the points and tracks
+        same = str(np.array_equal(built.xyz, reference.xyz)
+                   and np.array_equal(built.observations.pixels_xy, reference.observations.pixels_xy))
+    print(f"| {f'Ray, {workers} worker(s)' if workers else 'single process (no Ray)'} | {seconds:.1f} | "
+          f"{peak_rss_mb():.0f} | {', '.join(f'{mb:.0f}' for mb in sorted(peaks.values(), reverse=True)) or '-'} | "
+          f"{same} | {os.getloadavg()[0]:.1f} |", flush=True)
+
+
+def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int, dim: int = 128) -> None:
+    from gsff_plugin.aggregation import aggregate_hits, merge_weight_sets
+    from gsff_plugin.executors import tree_reduce, view_chunks
+    from gsff_plugin.raster import ViewHits
+    from gsff_plugin.registration import DescriptorSums, merge_descriptor_sums
+
+    generator = torch.Generator().manual_seed(0)
+    print(f"\n{num_gaussians} Gaussians, {hits_per_view} hits per view, chunks of 32 views, D = {dim}\n")
+    print("| views | chunks | merge_weight_sets s | merge_descriptor_sums s | entries |")
+    print("|---|---|---|---|---|")
+    for num_views in view_counts:
+        chunks = view_chunks(num_views, slots=1, chunk_views=32)
+        sets, sums = [], []
+        for chunk in chunks:
+            hits = []
+            for view_id in chunk:
+                ids = torch.randperm(num_gaussians, generator=generator)[:hits_per_view].sort().values
+                weights = 0.1 + 0.9 * torch.rand(hits_per_view, generator=generator)
+                hits.append((view_id, ViewHits(ids, weights, torch.randint(0, 640 * 480, (hits_per_view,)))))
+            part = aggregate_hits(num_gaussians, hits)
+            sets.append(part)
+            rows = (part.counts > 0).nonzero().squeeze(1)
+            sums.append(DescriptorSums(rows=rows, sums=torch.rand(len(rows), dim, generator=generator)))
+        clock = time.perf_counter()
+        merged = tree_reduce(merge_weight_sets, sets)
+        sets_seconds = time.perf_counter() - clock
+        clock = time.perf_counter()
+        tree_reduce(merge_descriptor_sums, sums)
+        sums_seconds = time.perf_counter() - clock
+        print(f"| {num_views} | {len(chunks)} | {sets_seconds:.3f} | {sums_seconds:.3f} | {merged.num_entries} |",
+              flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--gaussians", type=int, help="Gaussians of the outdoor scene (default: the preset's 1M)")
+    parser.add_argument("--views", type=int, help="training views (default: the preset's)")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--method", default="split")
+    parser.add_argument("--reduce-views", type=int, nargs="+", default=[64, 256, 1024, 4096])
+    parser.add_argument("--reduce-gaussians", type=int, default=200_000)
+    parser.add_argument("--work", type=Path, help="folder for the scene and maps (default: a temporary one)")
+    parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one build in this process (0: no Ray)
+    args = parser.parse_args()
+    if args.one is not None:
+        build_run(args.work / "scene", args.work, args.one, args.method)
+        return
+
+    from gsff_plugin.adapters.synthetic_io import write_scene
+
+    from gsff_plugin.synthetic import make_scene
+
+    work = args.work or Path(tempfile.mkdtemp(prefix="gsff-distributed-"))
+    scene_dir = work / "scene"
+    if not (scene_dir / "gaussians.ply").exists():
+        scene = make_scene("outdoor", seed=0, num_train=args.views, num_gaussians=args.gaussians)
+        write_scene(scene, scene_dir, overwrite=True)
+    from gsff_plugin.adapters import load_views
+
+    num_views = len(load_views(scene_dir / "sparse", scene_dir / "images"))
+    print(f"outdoor scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
+          f"{os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs\n")
+    print("| run | wall s | driver peak MB | worker peak MB | points and tracks equal | load average |")
+    print("|---|---|---|---|---|---|", flush=True)
+    for workers in [0, *args.workers]:
+        subprocess.run([sys.executable, __file__, "--one", str(workers), "--work", str(work), "--method",
+                        args.method], check=True)
+    reduce_times(args.reduce_views, args.reduce_gaussians, hits_per_view=args.reduce_gaussians // 10)
+    print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Where the map-reduce stages of a build run: in this process (``LocalExecutor``) or on Ray (``RayExecutor`` in
+``gsff_plugin.adapters.ray_backend``, imported only when asked for: the default path never imports Ray).
+
+An executor runs ``fn(shared, item)`` for every item (a chunk of view ids) and reduces the partial results with
+``merge(list_of_partials)`` in a fixed tree (groups of ``FAN_IN`` consecutive partials, level by level), so the
+result depends on the chunks only, never on which worker finished first.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol, TypeVar
+
+from .errors import InvalidConfigError
+from .progress import progress
+
+T = TypeVar("T")
+FAN_IN = 8
+"""Partials merged together at each level of the reduce tree."""
+CHUNK_VIEWS = 32
+"""Most views per chunk (a worker's memory grows with its chunk: hits, images and features of these views)."""
+
+
+class Executor(Protocol):
+    slots: int
+    """Chunks that run at the same time (worker processes or GPUs)."""
+
+    def map_reduce(self, fn: Callable[[Any, Any], T], merge: Callable[[list[T]], T], items: Sequence,
+                   shared: Any) -> T: ...
+
+
+def tree_reduce(merge_group: Callable[[list], T], partials: list, fan_in: int = FAN_IN) -> T:
+    """Merge ``partials`` (at least one) in groups of ``fan_in`` consecutive ones, level by level, down to one
+    (a group of one passes unmerged)."""
+    if not partials:
+        raise ValueError("tree_reduce: no partial results to merge")
+    while len(partials) > 1:
+        groups = [partials[i : i + fan_in] for i in range(0, len(partials), fan_in)]
+        partials = [merge_group(group) if len(group) > 1 else group[0] for group in groups]
+    return partials[0]
+
+
+def view_chunks(num_views: int, slots: int, chunk_views: int = CHUNK_VIEWS) -> list[list[int]]:
+    """Consecutive chunks of ``range(num_views)``, as even as possible: at least two per slot (so a slow chunk
+    does not hold up the rest), at most ``chunk_views`` views each, never empty."""
+    if num_views <= 0:
+        return []
+    count = min(num_views, max(2 * slots, -(-num_views // chunk_views)))
+    bounds = [round(i * num_views / count) for i in range(count + 1)]
+    return [list(range(bounds[i], bounds[i + 1])) for i in range(count)]
+
+
+class LocalExecutor:
+    """Runs every chunk in this process, one after the other (the reference of the distributed result)."""
+
+    slots = 1
+
+    def map_reduce(self, fn, merge, items, shared):
+        partials = [fn(shared, item) for item in progress(items, desc="chunks", total=len(items), unit="chunk")]
+        return tree_reduce(merge, partials)
+
+
+def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:
+    """None (the plain single-process path) unless ``workers`` (a local Ray with that many CPU workers) or
+    ``ray_address`` (a running Ray cluster, or "auto") is given; then a ``RayExecutor``."""
+    if workers is None and ray_address is None:
+        return None
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InvalidConfigError(f"workers = {workers!r} must be an integer >= 1 (--workers)")
+    from .adapters.ray_backend import RayExecutor
+
+    return RayExecutor(workers=workers, address=ray_address)

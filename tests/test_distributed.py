@@ -1,0 +1,219 @@
+"""Map-reduce over chunks of views equals the single-process build; the Ray backend (local Ray, 2 CPUs) gives the
+same maps and poses, survives a killed task, and the default path never imports Ray."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from gsff_plugin.aggregation import WeightSets, aggregate_hits, merge_weight_sets
+from gsff_plugin.executors import LocalExecutor, tree_reduce, view_chunks
+from gsff_plugin.raster import ViewHits
+from gsff_plugin.registration import descriptor_sums, finish_descriptors, merge_descriptor_sums, register_descriptors
+from gsff_plugin.views import View
+
+
+def random_hits(generator: torch.Generator, num_gaussians: int, num_views: int, pixels: int):
+    """Per view a random subset of the Gaussians with weights in [0.1, 1] and random pixels."""
+    hits = []
+    for view_id in range(num_views):
+        ids = torch.randperm(num_gaussians, generator=generator)[: int(torch.randint(1, num_gaussians, (1,),
+                                                                                        generator=generator))]
+        weights = 0.1 + 0.9 * torch.rand(len(ids), generator=generator)
+        hits.append((view_id, ViewHits(ids, weights, torch.randint(0, pixels, (len(ids),), generator=generator))))
+    return hits
+
+
+def assert_same_sets(a: WeightSets, b: WeightSets) -> None:
+    for field in ("offsets", "view_ids", "weights", "pixels", "counts", "psi"):
+        assert torch.equal(getattr(a, field), getattr(b, field)), field
+
+
+def test_merged_chunks_equal_the_weight_sets_of_all_views():
+    generator = torch.Generator().manual_seed(0)
+    hits = random_hits(generator, num_gaussians=300, num_views=23, pixels=64 * 48)
+    whole = aggregate_hits(300, hits)
+    chunks = view_chunks(23, slots=3, chunk_views=4)
+    assert [v for chunk in chunks for v in chunk] == list(range(23)) and max(map(len, chunks)) <= 4
+    # Chunks aggregated in shuffled order and merged in a two-level tree: the same sets, bit for bit.
+    parts = [aggregate_hits(300, [hits[v] for v in reversed(chunk)]) for chunk in chunks]
+    assert_same_sets(tree_reduce(merge_weight_sets, parts, fan_in=2), whole)
+    with pytest.raises(ValueError, match="two parts"):
+        merge_weight_sets([parts[0], parts[0]])
+
+
+def test_registration_sums_of_chunks_add_up_to_the_descriptors():
+    generator = torch.Generator().manual_seed(1)
+    width, height, num_views = 16, 12, 7
+    sets = aggregate_hits(50, random_hits(generator, 50, num_views, width * height))
+    views = [View(f"v{i}", f"v{i}.png", np.eye(3), np.eye(4), width, height) for i in range(num_views)]
+    images = {f"v{i}": torch.rand(3, height, width, generator=generator) for i in range(num_views)}
+    table = torch.randn(num_views, height, width, 8, generator=generator)
+
+    def describe(image, points):  # a fixed feature per (view, pixel): the view is found by its image
+        view = next(i for i in range(num_views) if images[f"v{i}"] is image)
+        xy = (points - 0.5).long()
+        return table[view, xy[:, 1], xy[:, 0]]
+
+    def load(view):
+        return images[view.name]
+
+    whole = register_descriptors(sets, describe, load, views)
+    parts = [descriptor_sums(sets, describe, load, views, view_ids=chunk) for chunk in ([0, 1], [2], [3, 4, 5], [6])]
+    merged = finish_descriptors(tree_reduce(merge_descriptor_sums, parts, fan_in=2), len(sets))
+    torch.testing.assert_close(merged, whole, rtol=0, atol=1e-6)
+    # The oracle: softmax over each W_n of the features at the argmax pixels, summed in float64 and normalised.
+    expected = torch.zeros(len(sets), 8, dtype=torch.float64)
+    for n in range(len(sets)):
+        entries = range(int(sets.offsets[n]), int(sets.offsets[n + 1]))
+        coefficients = torch.softmax(sets.weights[list(entries)].double(), 0)
+        for c, e in zip(coefficients, entries, strict=True):
+            pixel = int(sets.pixels[e])
+            feature = table[int(sets.view_ids[e]), pixel // width, pixel % width].double()
+            expected[n] += c * feature / feature.norm()
+    torch.testing.assert_close(merged.double(), torch.nn.functional.normalize(expected, dim=1), rtol=0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny_scene_dir(tmp_path_factory):
+    from gsff_plugin.adapters.synthetic_io import write_scene
+
+    from gsff_plugin.synthetic import make_scene
+
+    scene_dir = tmp_path_factory.mktemp("tiny") / "scene"
+    write_scene(make_scene("tiny", seed=0), scene_dir)
+    return scene_dir
+
+
+def build(scene_dir, out, **kwargs):
+    from gsff_plugin.build import build_map
+
+    return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out, device="cpu",
+                     **kwargs)
+
+
+@pytest.fixture(scope="module")
+def tiny_reference(tiny_scene_dir, tmp_path_factory):
+    """The single-process map of the tiny scene (no executor)."""
+    return build(tiny_scene_dir, tmp_path_factory.mktemp("reference") / "map")
+
+
+def assert_same_map(built, reference, descriptor_atol: float = 1e-6) -> None:
+    """The same selected Gaussians, scores and tracks, descriptors within ``descriptor_atol``."""
+    assert len(built) == len(reference) > 0
+    np.testing.assert_array_equal(built.xyz, reference.xyz)
+    np.testing.assert_array_equal(built.parent_ids, reference.parent_ids)
+    np.testing.assert_array_equal(built.scores, reference.scores)
+    for field in ("offsets", "view_ids", "pixels_xy", "weights"):
+        np.testing.assert_array_equal(getattr(built.observations, field), getattr(reference.observations, field))
+    np.testing.assert_allclose(built.descriptors, reference.descriptors, rtol=0, atol=descriptor_atol)
+
+
+@pytest.mark.slow
+def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scene_dir, tiny_reference, tmp_path):
+    executor = LocalExecutor()
+    executor.slots = 3  # 6 chunks of 2 views
+    assert_same_map(build(tiny_scene_dir, tmp_path / "map", executor=executor), tiny_reference)
+
+
+# ----- Ray (skipped without the distributed extra) -----
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray for the whole session (2 CPUs, no dashboard)."""
+    ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[distributed]'")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+def test_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference, tmp_path):
+    assert_same_map(build(tiny_scene_dir, tmp_path / "map", workers=2), tiny_reference)
+
+
+@pytest.mark.slow
+def test_build_on_ray_equals_the_demo_map(local_ray, demo_run, tmp_path):
+    from gsff_plugin.gsff_map import GSFFMap
+
+    out_dir, _ = demo_run
+    built = build(out_dir / "scene", tmp_path / "map", workers=2)
+    # The demo's map as written (descriptors stored in float16): the same points and tracks; descriptors to
+    # within float16 storage (the exact 1e-6 comparison is the tiny scene's).
+    assert_same_map(built, GSFFMap.load(out_dir / "map"), descriptor_atol=2e-3)
+
+
+def kill_first_attempt(marker):
+    """A wrapper of a chunk function whose first call anywhere kills its worker process (``marker`` records it)."""
+
+    def wrap(fn):
+        def chunk(shared, item):
+            if not os.path.exists(marker):
+                open(marker, "w").close()
+                os._exit(1)
+            return fn(shared, item)
+
+        return chunk
+
+    return wrap
+
+
+@pytest.mark.slow
+def test_a_killed_task_is_retried_and_the_build_is_unchanged(local_ray, tiny_scene_dir, tiny_reference, tmp_path):
+    from gsff_plugin.adapters.ray_backend import RayExecutor
+
+    marker = tmp_path / "killed"
+    wrap = kill_first_attempt(str(marker))
+
+    class Killing(RayExecutor):
+        def map_reduce(self, fn, merge, items, shared):
+            return super().map_reduce(wrap(fn), merge, items, shared)
+
+    built = build(tiny_scene_dir, tmp_path / "map", executor=Killing())
+    assert marker.exists()  # a worker did die
+    assert_same_map(built, tiny_reference)
+
+
+@pytest.mark.slow
+def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ray, demo_run, tmp_path):
+    import json
+
+    from gsff_plugin.adapters import read_results
+
+    from gsff_plugin.localize import localize
+
+    out_dir, _ = demo_run
+    scene = out_dir / "scene"
+    queries = tmp_path / "queries.txt"
+    lines = (scene / "queries_with_intrinsics.txt").read_text().splitlines()
+    # A query whose image is missing fails as in the single-process path, in its place in the list.
+    queries.write_text("\n".join(lines[:2] + ["missing.png " + lines[0].split(" ", 1)[1]] + lines[2:]) + "\n")
+    results = localize(out_dir / "map", queries, scene / "images", tmp_path / "results.txt", workers=2)
+    names = [line.split()[0] for line in queries.read_text().splitlines()]
+    assert [r.name for r in results] == names
+    stats = [json.loads(line) for line in (tmp_path / "results_stats.jsonl").read_text().splitlines()]
+    assert [s["name"] for s in stats] == names
+    assert not stats[2]["success"] and "missing.png" in stats[2]["reason"]
+    expected, got = read_results(out_dir / "results.txt"), read_results(tmp_path / "results.txt")
+    assert sorted(got) == sorted(expected) == sorted(names[:2] + names[3:])
+    for name, pose in expected.items():
+        np.testing.assert_allclose(got[name], pose, rtol=0, atol=1e-6)
+
+
+def test_a_default_build_never_imports_ray(tiny_scene_dir, tmp_path):
+    script = (
+        "import sys\nfrom gsff_plugin.cli import main\n"
+        f"code = main(['--quiet', 'build', '--colmap', r'{tiny_scene_dir / 'sparse'}', '--images', "
+        f"r'{tiny_scene_dir / 'images'}', '--gaussians', r'{tiny_scene_dir / 'gaussians.ply'}', '--out', "
+        f"r'{tmp_path / 'map'}', '--method', 'plug-fast', '--device', 'cpu'])\n"
+        "assert code == 0 and (sys.modules.get('ray') is None), sorted(m for m in sys.modules if 'ray' in m)\n"
+    )
+    subprocess.run([sys.executable, "-c", script], check=True, timeout=600)
+    assert (tmp_path / "map" / "descriptors.h5").exists()
