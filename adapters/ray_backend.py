@@ -64,14 +64,19 @@ class RayExecutor:
     def options(self) -> dict:
         return {"num_cpus": 1, "num_gpus": self.num_gpus, "max_retries": self.max_retries}
 
+    def _submit(self, fn: Callable, items: Sequence, shared: Any) -> list:
+        task = self.ray.remote(_run_chunk).options(**self.options())
+        shared_ref = self.ray.put(shared)
+        return [task.remote(fn, shared_ref, item) for item in items]
+
+    def map(self, fn: Callable, items: Sequence, shared: Any) -> list:
+        refs = self._submit(fn, items, shared)
+        return [self.ray.get(ref) for ref in progress(refs, desc="tasks", total=len(refs), unit="task")]
+
     def map_reduce(self, fn: Callable, merge: Callable, items: Sequence, shared: Any) -> Any:
-        ray = self.ray
-        shared_ref = ray.put(shared)
-        task = ray.remote(_run_chunk).options(**self.options())
-        merge_task = ray.remote(_merge_group).options(num_cpus=1, max_retries=self.max_retries)
-        refs = [task.remote(fn, shared_ref, item) for item in items]
-        final = tree_reduce(lambda group: merge_task.remote(merge, *group), refs, FAN_IN)
-        return ray.get(final)
+        merge_task = self.ray.remote(_merge_group).options(num_cpus=1, max_retries=self.max_retries)
+        refs = self._submit(fn, items, shared)
+        return self.ray.get(tree_reduce(lambda group: merge_task.remote(merge, *group), refs, FAN_IN))
 
     def localize(self, map_dir: str | Path, images_dir: str | Path, queries: list, config, device: str) -> list:
         """``localize.localize_query`` for every ``(name, camera)`` of ``queries`` on ``slots`` actors that each

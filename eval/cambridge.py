@@ -151,6 +151,8 @@ def run(
     device: str = "auto",
     overwrite: bool = False,
     localizer_config=None,
+    workers: int | None = None,
+    ray_address: str | None = None,
     **build_overrides,
 ) -> dict:
     """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
@@ -164,4 +166,5 @@ def run(
     outputs = Path(outputs)
     prepared = [prepare_scene(dataset_root, scene, outputs / scene, gt_dir, gt_source) for scene in scenes]
     return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
-                      localizer_config=localizer_config, **build_overrides)
+                      localizer_config=localizer_config, workers=workers, ray_address=ray_address,
+                      **build_overrides)

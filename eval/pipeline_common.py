@@ -28,6 +28,7 @@ from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 
 from gsff_plugin import logger
 from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.executors import LocalExecutor, make_executor
 
 from . import metrics, report
 
@@ -309,10 +310,13 @@ def run_scenes(
     device: str = "auto",
     overwrite: bool = False,
     localizer_config=None,
+    workers: int | None = None,
+    ray_address: str | None = None,
     **build_overrides,
 ) -> dict:
     """Run every prepared scene (:func:`evaluate_scene`) and write ``benchmark.md``, ``benchmark.json`` and
     ``benchmark_errors.csv`` under ``outputs``; prints the tables. Every 3DGS path is checked before any build.
+    ``workers`` / ``ray_address``: the scenes run as Ray tasks, one per GPU or CPU (``executors.make_executor``).
 
     Returns the JSON report: ``dataset``, ``method``, ``label``, ``build_overrides``, ``localizer``, ``scenes``
     (records by scene) and ``average`` (``metrics.average`` plus mean ``map_mb`` and ``mapping_seconds``).
@@ -321,11 +325,11 @@ def run_scenes(
     paths = {scene.scene: scene_gaussians(gaussians, scene.scene, len(prepared)) for scene in prepared}
     records, errors = {}, {}
     start = time.perf_counter()
-    for scene in prepared:
-        records[scene.scene], errors[scene.scene] = evaluate_scene(
-            scene, paths[scene.scene], outputs / scene.scene, method=method, device=device, overwrite=overwrite,
-            localizer_config=localizer_config, build_overrides=build_overrides,
-        )
+    settings = dict(paths=paths, outputs=outputs, method=method, device=device, overwrite=overwrite,
+                    localizer_config=localizer_config, build_overrides=build_overrides)
+    executor = make_executor(workers, ray_address) or LocalExecutor()
+    for scene, (record, scene_errors) in zip(prepared, executor.map(_evaluate, prepared, settings), strict=True):
+        records[scene.scene], errors[scene.scene] = record, scene_errors
     average = metrics.average(records)
     average.update(
         map_mb=float(np.mean([record["map_mb"] for record in records.values()])),
@@ -351,6 +355,15 @@ def run_scenes(
     logger.info("wrote %s, %s and %s", *(outputs / f"{REPORT_STEM}{suffix}" for suffix in (".md", ".json",
                                                                                             "_errors.csv")))
     return result
+
+
+def _evaluate(settings: dict, scene: PreparedScene) -> tuple[dict, metrics.PoseErrors]:
+    """:func:`evaluate_scene` of one scene of :func:`run_scenes` (a task of an executor)."""
+    return evaluate_scene(
+        scene, settings["paths"][scene.scene], settings["outputs"] / scene.scene, method=settings["method"],
+        device=settings["device"], overwrite=settings["overwrite"], localizer_config=settings["localizer_config"],
+        build_overrides=settings["build_overrides"],
+    )
 
 
 def parse_override(text: str) -> tuple[str, object]:

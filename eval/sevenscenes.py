@@ -273,6 +273,8 @@ def run(
     device: str = "auto",
     overwrite: bool = False,
     localizer_config=None,
+    workers: int | None = None,
+    ray_address: str | None = None,
     **build_overrides,
 ) -> dict:
     """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
@@ -287,4 +289,5 @@ def run(
         for scene in scenes
     ]
     return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
-                      localizer_config=localizer_config, **build_overrides)
+                      localizer_config=localizer_config, workers=workers, ray_address=ray_address,
+                      **build_overrides)

@@ -28,6 +28,10 @@ class Executor(Protocol):
     def map_reduce(self, fn: Callable[[Any, Any], T], merge: Callable[[list[T]], T], items: Sequence,
                    shared: Any) -> T: ...
 
+    def map(self, fn: Callable[[Any, Any], T], items: Sequence, shared: Any) -> list[T]:
+        """``[fn(shared, item) for item in items]``, in the items' order."""
+        ...
+
 
 def tree_reduce(merge_group: Callable[[list], T], partials: list, fan_in: int = FAN_IN) -> T:
     """Merge ``partials`` (at least one) in groups of ``fan_in`` consecutive ones, level by level, down to one
@@ -55,9 +59,11 @@ class LocalExecutor:
 
     slots = 1
 
+    def map(self, fn, items, shared):
+        return [fn(shared, item) for item in progress(items, desc="tasks", total=len(items), unit="task")]
+
     def map_reduce(self, fn, merge, items, shared):
-        partials = [fn(shared, item) for item in progress(items, desc="chunks", total=len(items), unit="chunk")]
-        return tree_reduce(merge, partials)
+        return tree_reduce(merge, self.map(fn, items, shared))
 
 
 def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:

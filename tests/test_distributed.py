@@ -81,12 +81,13 @@ def test_registration_sums_of_chunks_add_up_to_the_descriptors():
 
 @pytest.fixture(scope="module")
 def tiny_scene_dir(tmp_path_factory):
+    """The tiny room, smaller still (6 training views at 160x120, 9000 Gaussians): a few seconds per build."""
     from gsff_plugin.adapters.synthetic_io import write_scene
 
     from gsff_plugin.synthetic import make_scene
 
     scene_dir = tmp_path_factory.mktemp("tiny") / "scene"
-    write_scene(make_scene("tiny", seed=0), scene_dir)
+    write_scene(make_scene("tiny", seed=0, num_train=6, num_query=2, size=(160, 120), num_gaussians=9000), scene_dir)
     return scene_dir
 
 
@@ -98,9 +99,15 @@ def build(scene_dir, out, **kwargs):
 
 
 @pytest.fixture(scope="module")
-def tiny_reference(tiny_scene_dir, tmp_path_factory):
-    """The single-process map of the tiny scene (no executor)."""
-    return build(tiny_scene_dir, tmp_path_factory.mktemp("reference") / "map")
+def tiny_reference_dir(tiny_scene_dir, tmp_path_factory):
+    """The folder of the single-process map of the tiny scene (no executor) and the map."""
+    map_dir = tmp_path_factory.mktemp("reference") / "map"
+    return map_dir, build(tiny_scene_dir, map_dir)
+
+
+@pytest.fixture(scope="module")
+def tiny_reference(tiny_reference_dir):
+    return tiny_reference_dir[1]
 
 
 def assert_same_map(built, reference, descriptor_atol: float = 1e-6) -> None:
@@ -117,7 +124,7 @@ def assert_same_map(built, reference, descriptor_atol: float = 1e-6) -> None:
 @pytest.mark.slow
 def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scene_dir, tiny_reference, tmp_path):
     executor = LocalExecutor()
-    executor.slots = 3  # 6 chunks of 2 views
+    executor.slots = 2  # 4 chunks of 1 or 2 views
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", executor=executor), tiny_reference)
 
 
@@ -182,29 +189,34 @@ def test_a_killed_task_is_retried_and_the_build_is_unchanged(local_ray, tiny_sce
 
 
 @pytest.mark.slow
-def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ray, demo_run, tmp_path):
+def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ray, tiny_scene_dir,
+                                                                        tiny_reference_dir, tmp_path):
     import json
 
     from gsff_plugin.adapters import read_results
 
     from gsff_plugin.localize import localize
 
-    out_dir, _ = demo_run
-    scene = out_dir / "scene"
-    queries = tmp_path / "queries.txt"
-    lines = (scene / "queries_with_intrinsics.txt").read_text().splitlines()
+    map_dir, _ = tiny_reference_dir
+    lines = (tiny_scene_dir / "queries_with_intrinsics.txt").read_text().splitlines()
     # A query whose image is missing fails as in the single-process path, in its place in the list.
-    queries.write_text("\n".join(lines[:2] + ["missing.png " + lines[0].split(" ", 1)[1]] + lines[2:]) + "\n")
-    results = localize(out_dir / "map", queries, scene / "images", tmp_path / "results.txt", workers=2)
-    names = [line.split()[0] for line in queries.read_text().splitlines()]
-    assert [r.name for r in results] == names
-    stats = [json.loads(line) for line in (tmp_path / "results_stats.jsonl").read_text().splitlines()]
-    assert [s["name"] for s in stats] == names
-    assert not stats[2]["success"] and "missing.png" in stats[2]["reason"]
-    expected, got = read_results(out_dir / "results.txt"), read_results(tmp_path / "results.txt")
-    assert sorted(got) == sorted(expected) == sorted(names[:2] + names[3:])
-    for name, pose in expected.items():
-        np.testing.assert_allclose(got[name], pose, rtol=0, atol=1e-6)
+    lines = lines[:1] + ["missing.png " + lines[0].split(" ", 1)[1]] + lines[1:]
+    (tmp_path / "queries.txt").write_text("\n".join(lines) + "\n")
+    names = [line.split()[0] for line in lines]
+    runs = {}
+    for label, workers in (("single", None), ("ray", 2)):
+        out = tmp_path / label / "results.txt"
+        out.parent.mkdir()
+        results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out, device="cpu",
+                           workers=workers)
+        assert [r.name for r in results] == names
+        stats = [json.loads(line) for line in (out.parent / "results_stats.jsonl").read_text().splitlines()]
+        assert [s["name"] for s in stats] == names
+        assert not stats[1]["success"] and "missing.png" in stats[1]["reason"]
+        runs[label] = read_results(out)
+    assert sorted(runs["ray"]) == sorted(runs["single"]) == sorted(names[:1] + names[2:])
+    for name, pose in runs["single"].items():
+        np.testing.assert_allclose(runs["ray"][name], pose, rtol=0, atol=1e-9)
 
 
 def test_a_default_build_never_imports_ray(tiny_scene_dir, tmp_path):

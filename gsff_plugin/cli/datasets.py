@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import distributed_options
+
 
 def _override(text: str) -> tuple[str, object]:
     from ..eval.pipeline_common import parse_override
@@ -30,6 +32,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--localizer", default="default", choices=("default", "fast"), help="localizer preset")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     parser.add_argument("--overwrite", action="store_true", help="rebuild maps that exist (default: reuse them)")
+    distributed_options(parser)  # here: one Ray task per scene
 
 
 def register(subparsers) -> None:
@@ -77,7 +80,8 @@ def run_cambridge(args) -> int:
 
     cambridge.run(args.dataset, args.gaussians, args.outputs, scenes=args.scenes, gt_dir=args.gt_dir,
                   gt_source=args.gt_source, method=args.method, device=args.device, overwrite=args.overwrite,
-                  localizer_config=_localizer(args), **dict(args.overrides))
+                  localizer_config=_localizer(args), workers=args.workers,
+                  ray_address=args.ray_address, **dict(args.overrides))
     return 0
 
 
@@ -87,5 +91,6 @@ def run_sevenscenes(args) -> int:
     sevenscenes.run(args.dataset, args.pgt, args.gaussians, args.outputs, scenes=args.scenes,
                     train_poses=args.train_poses, train_model=args.train_model, train_stride=args.train_stride,
                     method=args.method, device=args.device, overwrite=args.overwrite,
-                    localizer_config=_localizer(args), **dict(args.overrides))
+                    localizer_config=_localizer(args), workers=args.workers,
+                  ray_address=args.ray_address, **dict(args.overrides))
     return 0
