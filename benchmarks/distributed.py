@@ -6,8 +6,9 @@ Ray worker process (MB), and whether the map equals the single-process one. Then
 synthetic hits (chunks of 32 views), the seconds of ``merge_weight_sets`` and ``merge_descriptor_sums`` over all
 chunks (what the driver, or the reduce tasks, do). Report ``uptime``'s load average with the numbers.
 
-    python benchmarks/distributed.py                          # the outdoor preset's 1M Gaussians
-    python benchmarks/distributed.py --gaussians 200000 --views 24
+    python benchmarks/distributed.py                          # the outdoor preset (400k Gaussians, 100 views)
+    python benchmarks/distributed.py --gaussians 1000000      # a 1M scene
+    python benchmarks/distributed.py --gaussians 50000 --views 16 --size 320 180   # a loaded 2-core machine
 """
 
 from __future__ import annotations
@@ -101,10 +102,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--gaussians", type=int, help="Gaussians of the outdoor scene (default: the preset's 1M)")
     parser.add_argument("--views", type=int, help="training views (default: the preset's)")
+    parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the preset's)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--method", default="split")
-    parser.add_argument("--reduce-views", type=int, nargs="+", default=[64, 256, 1024, 4096])
-    parser.add_argument("--reduce-gaussians", type=int, default=200_000)
+    parser.add_argument("--reduce-views", type=int, nargs="+", default=[64, 256, 1024])
+    parser.add_argument("--reduce-gaussians", type=int, default=100_000)
     parser.add_argument("--work", type=Path, help="folder for the scene and maps (default: a temporary one)")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one build in this process (0: no Ray)
     args = parser.parse_args()
@@ -119,7 +121,7 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="gsff-distributed-"))
     scene_dir = work / "scene"
     if not (scene_dir / "gaussians.ply").exists():
-        scene = make_scene("outdoor", seed=0, num_train=args.views, num_gaussians=args.gaussians)
+        scene = make_scene("outdoor", seed=0, num_train=args.views, size=args.size, num_gaussians=args.gaussians)
         write_scene(scene, scene_dir, overwrite=True)
     from gsff_plugin.adapters import load_views
 

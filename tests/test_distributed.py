@@ -141,6 +141,17 @@ def local_ray():
     ray.shutdown()
 
 
+def test_ray_map_returns_the_results_in_the_items_order(local_ray):
+    """What the dataset pipelines run their scenes with: one task per item, results in the items' order."""
+    import operator
+
+    from gsff_plugin.adapters.ray_backend import RayExecutor
+
+    items = [np.arange(n) for n in (5, 1, 3, 0, 2)]
+    results = RayExecutor().map(operator.mul, items, shared=np.float64(2.5))
+    assert [r.tolist() for r in results] == [(2.5 * i).tolist() for i in items]
+
+
 @pytest.mark.slow
 def test_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference, tmp_path):
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", workers=2), tiny_reference)
