@@ -50,6 +50,7 @@ def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
     if workers:
         import ray
 
+        os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")  # a shared machine: no kills for others' memory
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     clock = time.perf_counter()
     built = build_map(*args, method=method, device="cpu", overwrite=True, workers=workers or None)
@@ -121,7 +122,8 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="gsff-distributed-"))
     scene_dir = work / "scene"
     if not (scene_dir / "gaussians.ply").exists():
-        scene = make_scene("outdoor", seed=0, num_train=args.views, size=args.size, num_gaussians=args.gaussians)
+        scene = make_scene("outdoor", seed=0, num_train=args.views, num_query=1, size=args.size,
+                           num_gaussians=args.gaussians)
         write_scene(scene, scene_dir, overwrite=True)
     from gsff_plugin.adapters import load_views
 

@@ -284,8 +284,11 @@ def localize(
     if executor is None:
         results = [localizer.localize(name, camera)
                    for name, camera in progress(query_list, desc="localize", unit="query")]
-    else:
+    else:  # the actors' log lines stay on their machines: the failures are reported here
         results = executor.localize(map_dir, images_dir, query_list, config, device)
+        for result in results:
+            if not result.success:
+                logger.warning("query %s not localized: %s", result.name, result.reason)
 
     out = Path(out)
     write_results(out, {r.name: r.cam_from_world for r in results if r.success})

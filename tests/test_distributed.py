@@ -133,8 +133,10 @@ def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scen
 
 @pytest.fixture(scope="session")
 def local_ray():
-    """One local Ray for the whole session (2 CPUs, no dashboard)."""
+    """One local Ray for the whole session (2 CPUs, no dashboard). Ray's memory monitor is off: on a shared
+    machine it kills these small workers for memory that other processes use (the tests retry nothing else)."""
     ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[distributed]'")
+    os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
     if not ray.is_initialized():
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
