@@ -109,10 +109,14 @@ def main() -> None:
     parser.add_argument("--reduce-views", type=int, nargs="+", default=[64, 256, 1024])
     parser.add_argument("--reduce-gaussians", type=int, default=100_000)
     parser.add_argument("--work", type=Path, help="folder for the scene and maps (default: a temporary one)")
+    parser.add_argument("--reduce-only", action="store_true", help="only the reduce timings (no scene, no builds)")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one build in this process (0: no Ray)
     args = parser.parse_args()
     if args.one is not None:
         build_run(args.work / "scene", args.work, args.one, args.method)
+        return
+    if args.reduce_only:
+        reduce_times(args.reduce_views, args.reduce_gaussians, hits_per_view=args.reduce_gaussians // 10)
         return
 
     from gsff_plugin.adapters.synthetic_io import write_scene
