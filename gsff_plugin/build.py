@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from . import __version__, logger
-from .aggregation import aggregate_weights
 from .config import BuildConfig
 from .devices import resolve_device
 from .errors import InputFileError, OutputExistsError
@@ -131,7 +130,7 @@ def build_map(
     executor = executor or make_executor(workers, ray_address)
     input_seconds = time.perf_counter() - start
 
-    aggregate = aggregate_weights if executor is None else Aggregator(executor, worker_device)
+    aggregate = None if executor is None else Aggregator(executor, worker_device)
     selection = select_map_gaussians(gaussians, views, config, aggregate=aggregate)
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device),

@@ -160,7 +160,7 @@ class Selection:
 
 
 def select_map_gaussians(
-    gaussians: Gaussians, views: Sequence[View], config: BuildConfig, aggregate: AggregateFn = aggregate_weights
+    gaussians: Gaussians, views: Sequence[View], config: BuildConfig, aggregate: AggregateFn | None = None
 ) -> Selection:
     """Pre-filter, (split and re-aggregate,) score and sample the Gaussians of a map (paper, impl. details).
 
@@ -169,9 +169,10 @@ def select_map_gaussians(
        ``config.anchors`` anchors on parent centres, keep every child of a chosen parent with non-empty W_n;
        ``plug``: aggregate again on the survivors (their clean weight sets), sample on psi.
 
-    ``aggregate``: how the weight sets are aggregated (``aggregation.aggregate_weights`` in this process, or a
-    map-reduce over chunks of views, ``mapreduce.Aggregator``, with the same result).
+    ``aggregate``: how the weight sets are aggregated (default ``aggregation.aggregate_weights`` in this process;
+    or a map-reduce over chunks of views, ``mapreduce.Aggregator``, with the same result).
     """
+    aggregate = aggregate or aggregate_weights
     device = gaussians.device
     timings = {"split": 0.0, "pre_filter": 0.0, "aggregation": 0.0, "sampling": 0.0}
     clock = _Clock(device)
