@@ -144,7 +144,7 @@ def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, t
     monkeypatch.setattr(build, "register_descriptors", interrupted)
     with pytest.raises(KeyboardInterrupt):
         build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map",
-                        device="cpu", method="plug", anchors=64)
+                        device="cpu", preset="plug", anchors=64)
     assert list(tmp_path.iterdir()) == []
 
     existing = demo_run[0] / "map"
@@ -167,7 +167,7 @@ def scene_copy(demo_run, tmp_path):
 @pytest.fixture
 def no_work(monkeypatch):
     """``gsff_plugin.build`` with its heavy work replaced by an AssertionError."""
-    import gsff_plugin.build as build
+    import gsff_plugin.pipelines.build as build
 
     def fail(*args, **kwargs):
         raise AssertionError("heavy work started before the inputs and the output were checked")
@@ -323,9 +323,9 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     import math
 
     from gsff_plugin.adapters import load_gaussians, write_ply
-    from gsff_plugin.build import build_map
 
     from gsff_plugin import logger
+    from gsff_plugin.pipelines.build import build_map
 
     gaussians = load_gaussians(scene_copy / "gaussians.ply")[::20]
     gaussians.log_scales = gaussians.log_scales + math.log(30.0)  # blobs far larger than the room's details
@@ -334,7 +334,7 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     logger.addHandler(caplog.handler)
     try:
         gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                             tmp_path / "map", device="cpu", method="plug", anchors=2048, extractor="aliked-t16",
+                             tmp_path / "map", device="cpu", preset="plug", anchors=2048, extractor="aliked-t16",
                              max_size=64)
     finally:
         logger.removeHandler(caplog.handler)
@@ -350,9 +350,9 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
 def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_path, monkeypatch):
     import re
 
-    import gsff_plugin.build as build
     from gsff_plugin.adapters import load_gaussians, similarity_transform, write_ply
 
+    import gsff_plugin.pipelines.build as build
     from gsff_plugin.cli import build_parser, main
 
     rotation = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])
@@ -409,8 +409,9 @@ def test_demo_checks_the_device_and_its_folder_first_and_leaves_nothing_on_failu
 
 
 def test_demo_failure_in_a_new_folder_removes_it(demo_scene, tmp_path, monkeypatch):
-    import gsff_plugin.build as build
     from gsff_plugin.demo import run_demo
+
+    import gsff_plugin.pipelines.build as build
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

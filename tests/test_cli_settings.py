@@ -58,6 +58,24 @@ def test_a_command_line_gives_the_preset_with_the_flags_given():
                                           "--out", "o", "--anchors", "2.5"])
 
 
+def test_gsff_build_hands_the_preset_and_the_flags_given_to_build_map(monkeypatch):
+    # --method names a preset (plug-fast), not BuildConfig.method (plug): it must not come back as an override
+    seen = {}
+    monkeypatch.setattr("gsff_plugin.pipelines.build.build_map", lambda *args, **kwargs: seen.update(kwargs))
+    args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
+                                             "--out", "o", "--method", "plug-fast", "--tau", "0.2",
+                                             "--allow-misaligned"])
+    assert args.func(args) == 0
+    overrides = {k: v for k, v in seen.items() if k not in ("preset", "device", "overwrite", "transforms",
+                                                            "workers", "ray_address")}
+    assert seen["preset"] == "plug-fast" and overrides == {"tau": 0.2, "allow_misaligned": True}
+    config = BuildConfig.preset(seen["preset"], **overrides)
+    assert (config.method, config.extractor, config.tau, config.allow_misaligned) == ("plug", "aliked-t16", 0.2, True)
+    args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
+                                             "--out", "o", "--no-allow-misaligned"])
+    assert args.allow_misaligned is False
+
+
 def test_the_top_level_parser_loads_no_torch():
     probe = "import sys; from gsff_plugin.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .common import distributed_options
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -20,6 +22,7 @@ def register(subparsers) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace a previous map folder (one holding build.json); never an input or another "
                              "file or folder")
+    distributed_options(parser)
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
@@ -39,6 +42,7 @@ def run(args) -> int:
     from .options import config_arguments
 
     build_map(args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
-              overwrite=args.overwrite, transforms=args.transforms,
-              **config_arguments(args, BuildConfig))
+              overwrite=args.overwrite, transforms=args.transforms, workers=args.workers,
+              ray_address=args.ray_address,
+              **config_arguments(args, BuildConfig, skip=("method",)))
     return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .common import distributed_options
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -15,6 +17,7 @@ def register(subparsers) -> None:
     parser.add_argument("--images", required=True, help="folder the query names are relative to")
     parser.add_argument("--out", required=True, help="results file to write")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
+    distributed_options(parser)
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
@@ -35,7 +38,8 @@ def run(args) -> int:
 
     config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))
     try:
-        results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device)
+        results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device,
+                           workers=args.workers, ray_address=args.ray_address)
     except KeyboardInterrupt:  # localize has said what it kept
         return 130
     return 0 if any(r.success for r in results) else 1

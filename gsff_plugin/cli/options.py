@@ -32,7 +32,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_class: type, sk
                                choices=list(choices() if callable(choices) else choices) if choices else None)
 
 
-def config_arguments(args: argparse.Namespace, config_class: type) -> dict[str, Any]:
-    """The fields of ``config_class`` given on the command line (name -> value)."""
+def config_arguments(args: argparse.Namespace, config_class: type, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The fields of ``config_class`` but those in ``skip`` given on the command line (name -> value)."""
     return {f.name: getattr(args, f.name) for f in dataclasses.fields(config_class)
-            if getattr(args, f.name, None) is not None}
+            if f.name not in skip and getattr(args, f.name, None) is not None}

@@ -26,6 +26,7 @@ from ..baselines import SELECTORS
 from ..config import BuildConfig
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, InvalidConfigError
+from ..executors import Executor
 from ..features import Extractor, get_extractor
 from ..features.base import MIN_IMAGE_SIZE
 from ..gaussians import Gaussians
@@ -33,6 +34,7 @@ from ..gsff_map import GSFFMap, Observations
 from ..registration import LoadImageFn, register_descriptors
 from ..sampling import Selection, select_map_gaussians
 from ..views import View
+from .mapreduce import Aggregator, make_executor, register_descriptors_on
 
 SMALL_MAP_SHARE = 0.05
 """A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why. Measured
@@ -48,20 +50,30 @@ def map_from_selection(
     config: dict,
     max_size: int,
     sample_at: str = "auto",
+    executor: Executor | None = None,
+    worker_device: str = "auto",
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
     ``config`` is the JSON-able configuration stored with the map, with ``sample_at`` as used; ``sample_at``:
     where registration samples the features (``registration``; "auto": "centre" if the extractor has dense
     descriptors, else "argmax"); ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
+    ``executor``: run the registration on it (``mapreduce``: its workers make the extractor by name on
+    ``worker_device`` and read the images from the views' paths), else in this process.
     """
     if sample_at == "auto":
         sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
     clock = time.perf_counter()
-    descriptors = register_descriptors(
-        selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
-        means=selection.gaussians.means,
-    )
+    if executor is None:
+        descriptors = register_descriptors(
+            selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
+            means=selection.gaussians.means,
+        )
+    else:
+        descriptors = register_descriptors_on(
+            executor, selection.weight_sets, views, extractor.name, sample_at, selection.gaussians.means,
+            device=worker_device, precision=extractor.precision,
+        )
     registration_seconds = time.perf_counter() - clock
     sets = selection.weight_sets.to("cpu")
     return GSFFMap(
@@ -97,6 +109,9 @@ def build_map(
     config: BuildConfig | None = None,
     selector: str | None = None,
     transforms: str | Path | None = None,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    executor: Executor | None = None,
     **config_overrides,
 ) -> GSFFMap:
     """Build a map and write it to ``out_dir``; returns the in-memory map.
@@ -111,6 +126,9 @@ def build_map(
     dataparser_transforms.json for a splatfacto PLY.
     Every input and the output are checked before any heavy work (``check_inputs``); ``overwrite`` replaces
     only a previous map folder (one holding ``build.json``), never an input or anything else.
+    ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
+    stages as Ray tasks (``mapreduce.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
+    map is the single-process one (descriptors within float32 rounding).
     """
     start = time.perf_counter()
     overrides = {k: v for k, v in config_overrides.items() if v is not None}
@@ -121,20 +139,24 @@ def build_map(
     if selector is not None and selector not in SELECTORS:
         raise InvalidConfigError(f"selector = {selector!r} is unknown; use one of {', '.join(SELECTORS)} or None")
     select = SELECTORS[selector] if selector else select_map_gaussians
-    device = resolve_device(device)
+    worker_device, device = device, resolve_device(device)
     label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
     logger.info("building a %s map with %s", label, config)
     views, gaussians, alignment = check_inputs(
         colmap_dir, images_dir, gaussians_path, out_dir, config, device, overwrite, transforms
     )
     extractor = get_extractor(config.extractor, device, config.precision)
+    executor = executor or make_executor(workers, ray_address)
     input_seconds = time.perf_counter() - start
 
-    selection = select(gaussians, views, config)
+    if selector is None and executor is not None:
+        selection = select(gaussians, views, config, aggregate=Aggregator(executor, worker_device))
+    else:
+        selection = select(gaussians, views, config)
     recorded = {**config.to_dict(), "device": device, **({"method": selector} if selector else {})}
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded, config.max_size,
-        sample_at=config.sample_at,
+        sample_at=config.sample_at, executor=executor, worker_device=worker_device,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start

@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +47,7 @@ from ..matching import many_to_one_count, match_descriptors
 from ..progress import progress
 from ..refinement import refine_correspondences
 from ..views import working_size
+from .mapreduce import make_executor
 
 REFERENCE_EDGE = 640
 """Longest image edge (px) at which ``ransac_max_error`` is given; it is scaled with the working resolution."""
@@ -330,6 +332,8 @@ def localize(
     out: str | Path,
     config: LocalizerConfig | None = None,
     device: str = "auto",
+    workers: int | None = None,
+    ray_address: str | None = None,
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
@@ -338,6 +342,9 @@ def localize(
     any reason (its exception included) is a stats line with its reason and a warning, and the batch goes on.
     Ctrl-C stops it with what is written (and the summary so far), then re-raises ``KeyboardInterrupt``. Before
     any work: outputs that are inputs, a wrong images folder and a map the extractor cannot match are errors.
+    ``workers`` (a local Ray) or ``ray_address`` (a running cluster): the queries go to Ray actors that each load
+    the map once (``mapreduce.make_executor``, docs/DISTRIBUTED.md); the lines are written in the query list's
+    order as the results come back.
     """
     config = config or LocalizerConfig()
     device = resolve_device(device)
@@ -349,12 +356,18 @@ def localize(
         _require_some_images(images_dir, [name for name, _ in query_list])
         gsff_map = read_map(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
+        executor = make_executor(workers, ray_address)
     except KeyboardInterrupt:
         logger.error("interrupted before the first query; nothing was written")
         raise
     results: list[LocalizationResult] = []
     try:
-        _localize_batch(gsff_map, query_list, images_dir, out, config, device, results)
+        if executor is None:
+            outcomes = (_localize_query(gsff_map, images_dir / name, camera, config, name, device)
+                        for name, camera in progress(query_list, desc="localize", unit="query"))
+        else:
+            outcomes = iter(executor.localize(map_dir, images_dir, query_list, config, device))
+        _write_batch(outcomes, out, results)
     except KeyboardInterrupt:
         _write_summary(out, results, config, interrupted=True)
         logger.error("interrupted after %d of %d queries; their results are in %s, their stats in %s",
@@ -371,20 +384,34 @@ def localize(
     return results
 
 
-def _localize_batch(gsff_map: GSFFMap, query_list: list, images_dir: Path, out: Path, config: LocalizerConfig,
-                    device: str, results: list[LocalizationResult]) -> None:
-    """The loop of ``localize``: each query's result appended to ``results`` and its lines written at once."""
-
+def _write_batch(outcomes: Iterator[LocalizationResult], out: Path, results: list[LocalizationResult]) -> None:
+    """The loop of ``localize``: each result of ``outcomes`` appended to ``results`` and its lines written at once
+    (its pose to ``out`` when it succeeded, its statistics always)."""
     with LineLog(out) as poses, LineLog(stats_paths(out)[0]) as stats:
-        for name, camera in progress(query_list, desc="localize", unit="query"):
-            result = _localize_query(gsff_map, images_dir / name, camera, config, name, device)
+        for result in outcomes:
             if result.success:
-                poses.append(result_line(name, result.cam_from_world))
+                poses.append(result_line(result.name, result.cam_from_world))
             else:
                 details = f" ({'; '.join(result.doubts)})" if result.doubts else ""
-                logger.warning("query %s not localized: %s%s", name, result.reason, details)
+                logger.warning("query %s not localized: %s%s", result.name, result.reason, details)
             stats.append(json.dumps(result.stats()))
             results.append(result)
+
+
+class QueryLocalizer:
+    """A loaded map and the query images' folder, localizing queries one at a time (one per Ray actor with
+    ``--workers``, ``ray_backend``). A query that fails is returned with its reason, never raised."""
+
+    def __init__(self, map_dir: str | Path, images_dir: str | Path, config: LocalizerConfig | None = None,
+                 device: str = "auto") -> None:
+        self.config = config or LocalizerConfig()
+        self.device = resolve_device(device)
+        self.map = read_map(map_dir, with_tracks=False)
+        self.images_dir = Path(images_dir)
+
+    def localize(self, name: str, camera: pycolmap.Camera) -> LocalizationResult:
+        """The query ``images_dir / name`` taken by ``camera`` (a pycolmap.Camera of the stored image)."""
+        return _localize_query(self.map, self.images_dir / name, camera, self.config, name, self.device)
 
 
 def _localize_query(gsff_map: GSFFMap, path: Path, camera, config: LocalizerConfig, name: str,
