@@ -4,6 +4,7 @@ Rows (one extractor, one localizer and one RANSAC setting for all; by default th
 sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer sparse``;
 ``--features disk --sample-at centre --localizer default`` measures the project's defaults instead):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
+- SplitGS-Loc + point refinement (``split-refine``): ``split`` with ``refine_points`` on (``point_refinement``);
 - Projection+Average (paper Table 3b): ``baselines.select_projection_average`` at PlugGS-Loc's anchor budget;
 - NN upsampling (paper Table 3b): ``baselines.select_nn_upsampled`` with anchors = SplitGS-Loc's map points / 4
   on the same scene (each chosen parent brings itself and 3 midpoints): maps of about equal size;
@@ -60,9 +61,10 @@ from gsff_plugin.features import get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.localize import LocalizerConfig, localize_image
 
-ROWS = ("split", "plug", "proj-avg", "nn-upsampling", "sfm")
+ROWS = ("split", "split-refine", "plug", "proj-avg", "nn-upsampling", "sfm")
 LABELS = {
     "split": "SplitGS-Loc",
+    "split-refine": "SplitGS-Loc + point refinement",
     "plug": "PlugGS-Loc",
     "proj-avg": "Projection+Average",
     "nn-upsampling": "NN upsampling",
@@ -113,7 +115,8 @@ SUITES = {
     ],
     "snowmiku84": [SceneSpec("snowmiku_colmap-all", "snowmiku_colmap", map_every=1)],
 }
-"""``snowmiku84``: the fitted snowmiku 3DGS mapped from all 84 training photos (run with ``--rows split plug``)."""
+"""``snowmiku84``: the fitted snowmiku 3DGS mapped from all 84 training photos (run with ``--rows split
+split-refine sfm``)."""
 
 
 def source_digest(*modules) -> str:
@@ -167,7 +170,9 @@ def row_config(row: str, features: str, **overrides) -> BuildConfig:
     Features are sampled at the paper's argmax pixels unless ``sample_at`` is overridden."""
     overrides.setdefault("sample_at", "argmax")
     if row in ("split", "plug"):
-        return BuildConfig.preset(row, extractor=features, **overrides)
+        return BuildConfig.preset(row, extractor=features, **{"refine_points": False, **overrides})
+    if row == "split-refine":
+        return BuildConfig.preset("split", extractor=features, **{**overrides, "refine_points": True})
     if row == "proj-avg":
         return BuildConfig.preset("plug", extractor=features, **overrides)
     if row == "nn-upsampling":
@@ -181,7 +186,7 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features:
     """The map of one row on one scene folder and its mapping seconds (inputs to finished map, not writing).
     SplitGS-Loc / PlugGS-Loc maps are also written to ``work/maps/<scene>/<map_name or row>``."""
     start = time.perf_counter()
-    if row in ("split", "plug"):
+    if row in ("split", "split-refine", "plug"):
         gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians,
                              work / "maps" / scene.name / (map_name or row), device=device, overwrite=True,
                              config=config)
@@ -250,7 +255,7 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
             map_name: str = "") -> dict:
     """Build and localize one row on every folder of a scene (folds pooled); the row's table entry, with every
     query's errors (``queries``: name -> [metres, degrees], inf / 180 when not localized)."""
-    gt, estimates, records, points, megabytes, seconds, database = {}, {}, [], [], [], [], []
+    gt, estimates, records, points, megabytes, seconds, database, stages = {}, {}, [], [], [], [], [], []
     for scene in scenes:
         gsff_map, mapping_seconds = build_row(row, scene, config, features, work, device, map_name)
         with shared:
@@ -261,6 +266,8 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         points.append(len(gsff_map))
         megabytes.append(gsff_map.size_mb())
         seconds.append(mapping_seconds)
+        stages.append({"timings": gsff_map.stats.get("timings"), "load_average": os.getloadavg()[0],
+                       "point_refinement": gsff_map.stats.get("point_refinement")})
         if row == "sfm":  # what hloc keeps besides: every training keypoint, float16 (x, y, score, descriptor)
             database.append(gsff_map.stats["counts"]["keypoints"] * (gsff_map.descriptor_dim + 3) * 2 / 1e6)
         del gsff_map
@@ -280,6 +287,7 @@ def run_row(row, scenes, config, features, localizer, work, device, shared: Shar
         "keypoint_database_mb": float(np.mean(database)) if database else None,
         "queries": {n: [float(t), float(r)] for n, t, r in zip(errors.names, errors.t_err, errors.r_err, strict=True)},
         "recall_5cm5deg_by_kind": recall_by_kind(errors, kinds),
+        "build_stats": stages,
     }
 
 
@@ -367,6 +375,29 @@ def targets_section(results: dict[str, list[dict]]) -> str:
                          f"{'yes' if small else 'no'} (with hloc's keypoint database of the training images "
                          f"{m['map_mb'] + m['keypoint_database_mb']:.2f} MB); median {s['median_t_cm']:.2f} <= "
                          f"SfM {m['median_t_cm']:.2f}: {'yes' if good else 'no'}")
+    return "\n".join(lines)
+
+
+def paired_section(results: dict[str, list[dict]]) -> str:
+    """Per scene and row, on how many queries (paired, query by query) its translation / rotation error is below
+    the SfM map's."""
+    lines = ["### paired against the SfM map (queries where the row's error is lower)", "",
+             "| scene | method | translation wins | rotation wins | both |", "|---|---|---|---|---|"]
+    for scene, entries in results.items():
+        by_row = {e["row"]: e for e in entries}
+        if "sfm" not in by_row:
+            continue
+        reference = by_row["sfm"]["queries"]
+        for row, entry in by_row.items():
+            if row == "sfm":
+                continue
+            names = sorted(set(entry["queries"]) & set(reference))
+            t = sum(entry["queries"][n][0] < reference[n][0] for n in names)
+            r = sum(entry["queries"][n][1] < reference[n][1] for n in names)
+            both = sum(entry["queries"][n][0] < reference[n][0] and entry["queries"][n][1] < reference[n][1]
+                       for n in names)
+            lines.append(f"| {scene} | {LABELS[row]} | {t} / {len(names)} | {r} / {len(names)} | "
+                         f"{both} / {len(names)} |")
     return "\n".join(lines)
 
 
@@ -478,7 +509,7 @@ def main() -> None:
                 print(f"{spec.name:>22} {LABELS[row]:>22}: {table_row('', results[spec.name][-1])} "
                       f"({time.perf_counter() - clock:.0f} s)", flush=True)
             sections.append(scene_section(spec.name, scenes, results[spec.name]))
-        body = "\n\n".join(sections + [overall_section(results), targets_section(results)])
+        body = "\n\n".join(sections + [overall_section(results), paired_section(results), targets_section(results)])
     total = time.perf_counter() - start
     text = "\n".join(header) + body + f"\n\nTotal {total / 60:.1f} min (load average at the end "\
         f"{os.getloadavg()[0]:.1f}).\n"

@@ -1,7 +1,8 @@
 """The map builder: COLMAP model + images + trained 3DGS -> a GSFF map folder (SplitGS-Loc / PlugGS-Loc).
 
 Stages (timed into ``build.json``, the paper's Table A1): input checks, pre-filter, split, aggregation,
-sampling (``sampling.select_map_gaussians``), registration (``registration.register_descriptors``), export
+sampling (``sampling.select_map_gaussians``), registration (``registration.register_descriptors``), point
+refinement (``point_refinement``, when ``BuildConfig.refine_points``), export
 (``adapters.map_io.write_map``, atomic: an interrupted build leaves no map folder behind).
 """
 
@@ -19,9 +20,10 @@ import torch
 from . import __version__, logger
 from .config import BuildConfig
 from .devices import resolve_device
-from .errors import InputFileError, OutputExistsError
+from .errors import InputFileError, InvalidConfigError, OutputExistsError
 from .features import Extractor, get_extractor
 from .gsff_map import GSFFMap, Observations
+from .point_refinement import RefineSettings, make_caches, refine_points
 from .registration import LoadImageFn, register_descriptors
 from .sampling import Selection, select_map_gaussians
 from .views import View
@@ -35,24 +37,59 @@ def map_from_selection(
     config: dict,
     max_size: int,
     sample_at: str = "auto",
+    refine: RefineSettings | None = None,
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
     ``config`` is the JSON-able configuration stored with the map, with ``sample_at`` as used; ``sample_at``:
     where registration samples the features (``registration``; "auto": "centre" if the extractor has dense
     descriptors, else "argmax"); ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
+    ``refine``: run the point refinement (``point_refinement``) with these settings after registration, from the
+    dense maps registration computes; its seconds go to ``timings['point_refinement']`` (the window gathering
+    during registration included, and taken out of ``registration``), its statistics to
+    ``stats['point_refinement']``, and the refined points and tracks into the map.
     """
     if sample_at == "auto":
         sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
+    if refine is not None and not getattr(extractor, "has_dense_descriptors", False):
+        raise InvalidConfigError(
+            f"refine_points needs an extractor with dense descriptors; {extractor.name} has none: "
+            "use --features disk or --no-refine-points"
+        )
+    sets = selection.weight_sets
+    means = selection.gaussians.means
+    caches = make_caches(sets, means, views, refine, extractor.dim) if refine is not None else []
     clock = time.perf_counter()
     descriptors = register_descriptors(
-        selection.weight_sets, extractor.describe, load_image, views, sample_at=sample_at,
-        means=selection.gaussians.means,
+        sets, extractor.describe, load_image, views, sample_at=sample_at, means=means,
+        dense_fn=extractor.dense_descriptors if caches else None, on_dense=caches[0].collect if caches else None,
+        normalized=not caches,
     )
     registration_seconds = time.perf_counter() - clock
-    sets = selection.weight_sets.to("cpu")
+    timings = {**selection.timings, "registration": registration_seconds}
+    stats = {}
+    observations = Observations.from_flat_pixels(
+        sets.offsets.cpu(), sets.view_ids.cpu(), sets.pixels.cpu(), sets.weights.cpu(), [v.width for v in views]
+    )
+    xyz = means.double()
+    if caches:
+        gathered = caches[0].seconds
+        clock = time.perf_counter()
+        refined = refine_points(
+            sets, means, selection.gaussians.scales.amax(dim=1), descriptors,
+            torch.from_numpy(observations.pixels_xy).to(means.device), views, caches,
+            lambda v: extractor.dense_descriptors(load_image(views[v])), refine,
+        )
+        timings["registration"] = registration_seconds - gathered
+        timings["point_refinement"] = gathered + time.perf_counter() - clock
+        xyz, descriptors = refined.xyz, torch.nn.functional.normalize(refined.descriptor_sums, dim=1)
+        observations = Observations(observations.offsets, observations.view_ids, refined.pixels.cpu(),
+                                    observations.weights)
+        stats["point_refinement"] = refined.stats
+        logger.info("point refinement: %s", refined.stats)
+    sets = sets.to("cpu")
     return GSFFMap(
-        xyz=selection.gaussians.means.double(),
+        xyz=xyz,
         descriptors=descriptors,
         extractor=extractor.name,
         max_size=max_size,
@@ -60,15 +97,14 @@ def map_from_selection(
         parent_ids=selection.parent_ids,
         rgb=(selection.gaussians.rgb * 255).round().to(torch.uint8),
         views=list(views),
-        observations=Observations.from_flat_pixels(
-            sets.offsets, sets.view_ids, sets.pixels, sets.weights, [v.width for v in views]
-        ),
+        observations=observations,
         config={**config, "sample_at": sample_at, "package_version": __version__},
         stats={
             "counts": selection.counts,
             "num_views": len(views),
             "mean_weight_set_size": float(sets.counts.double().mean()) if len(sets) else 0.0,
-            "timings": {**selection.timings, "registration": registration_seconds},
+            **stats,
+            "timings": timings,
         },
     )
 
@@ -115,6 +151,7 @@ def build_map(
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device),
         {**config.to_dict(), "device": device}, config.max_size, sample_at=config.sample_at,
+        refine=config.refine_settings() if config.refine_points else None,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start

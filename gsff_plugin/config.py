@@ -14,6 +14,7 @@ from typing import Any
 
 from .errors import InvalidConfigError
 from .features import DEFAULT_EXTRACTOR
+from .point_refinement import RefineSettings
 from .registration import SAMPLE_AT
 from .splitting import check_beta
 
@@ -38,6 +39,15 @@ class BuildConfig:
       Gaussian's centre, the map point, which the localizer's dense refinement compares against), "argmax"
       (the paper's argmax pixel) or "auto" (the default: "centre" for extractors with dense descriptors,
       whose maps get refined, else "argmax"); see ``registration`` and docs/RESULTS.md for the comparison.
+    - ``refine_points``: move each map point to where its descriptor is found in its views (``point_refinement``;
+      needs an extractor with dense descriptors).
+    - ``refine_views``: views searched per point, those of its largest composition weights.
+    - ``refine_radius``: search window half-size in pixels around the centre's projection.
+    - ``refine_min_score``: smallest cosine of a found observation.
+    - ``refine_min_views``: observations a point needs to be triangulated (fewer: it keeps its centre).
+    - ``refine_max_residual``: largest reprojection error in pixels of a kept observation.
+    - ``refine_move_scale``: largest move, in units of the Gaussian's largest standard deviation.
+    - ``refine_memory_mb``: memory budget of the cached descriptor windows (more needs more passes over the views).
     """
 
     method: str = "split"
@@ -50,6 +60,14 @@ class BuildConfig:
     extractor: str = DEFAULT_EXTRACTOR
     backend: str = "auto"
     sample_at: str = "auto"
+    refine_points: bool = False
+    refine_views: int = 8
+    refine_radius: int = 3
+    refine_min_score: float = 0.75
+    refine_min_views: int = 3
+    refine_max_residual: float = 1.0
+    refine_move_scale: float = 3.0
+    refine_memory_mb: int = 2048
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -57,7 +75,16 @@ class BuildConfig:
         if not 0.0 < self.tau <= 1.0:
             raise InvalidConfigError(f"tau = {self.tau} is outside (0, 1]; the paper uses 0.1")
         check_beta(self.beta)
-        for name in ("anchors", "k", "max_size"):
+        if not isinstance(self.refine_points, bool):
+            raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be true or false")
+        if isinstance(self.refine_min_views, int) and self.refine_min_views < 2:
+            raise InvalidConfigError(f"refine_min_views = {self.refine_min_views} must be at least 2 (triangulation)")
+        for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+                raise InvalidConfigError(f"{name} = {value!r} must be a positive number")
+        for name in ("anchors", "k", "max_size", "refine_views", "refine_radius", "refine_min_views",
+                     "refine_memory_mb"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InvalidConfigError(f"{name} = {value!r} must be a positive integer")
@@ -92,8 +119,16 @@ class BuildConfig:
             raise InvalidConfigError(f"unknown build setting(s) {unknown}; known settings: {sorted(known)}")
         return BuildConfig(**values)
 
+    def refine_settings(self) -> RefineSettings:
+        """The point refinement's settings (the ``refine_*`` fields)."""
+        return RefineSettings(
+            views=self.refine_views, radius=self.refine_radius, min_score=self.refine_min_score,
+            min_views=self.refine_min_views, max_residual=self.refine_max_residual,
+            move_scale=self.refine_move_scale, memory_mb=self.refine_memory_mb,
+        )
+
     def __str__(self) -> str:
-        return "\n".join(f"{f.name:>10}: {getattr(self, f.name)}" for f in fields(self))
+        return "\n".join(f"{f.name:>19}: {getattr(self, f.name)}" for f in fields(self))
 
 
 PRESETS: dict[str, BuildConfig] = {

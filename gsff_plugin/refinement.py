@@ -52,6 +52,27 @@ def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tens
     return (0.5 * (left - right) / curvature).clamp(-0.5, 0.5)
 
 
+def window_peaks(scores: torch.Tensor, min_score: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The sub-pixel maxima of score windows ``scores (N, S, S)`` (row-major: ``scores[:, dy, dx]``).
+
+    Returns ``keep (N,) bool`` (best score > ``min_score`` and not on the window's border), ``offsets (N, 2)``
+    float32 (x, y) of the maximum in window pixels from the top-left entry (best entry plus the parabola fit
+    along x and along y, at most half a pixel each way; meaningful where ``keep``) and ``best (N,)`` the best
+    scores. Shared by the query-side refinement and the map-point refinement (``point_refinement``).
+    """
+    side = scores.shape[1]
+    best_score, best = scores.reshape(len(scores), -1).max(dim=1)
+    by, bx = best // side, best % side
+    keep = (best_score > min_score) & (by > 0) & (by < side - 1) & (bx > 0) & (bx < side - 1)
+    rows = torch.arange(len(scores), device=scores.device)
+    cy, cx = by.clamp(1, side - 2), bx.clamp(1, side - 2)
+    centre = scores[rows, cy, cx]
+    dx = _parabola_offset(scores[rows, cy, cx - 1], centre, scores[rows, cy, cx + 1])
+    dy = _parabola_offset(scores[rows, cy - 1, cx], centre, scores[rows, cy + 1, cx])
+    offsets = torch.stack([bx + torch.where(keep, dx, 0), by + torch.where(keep, dy, 0)], dim=1).float()
+    return keep, offsets, best_score
+
+
 def refine_correspondences(
     dense: torch.Tensor,
     xyz: np.ndarray,
@@ -94,19 +115,11 @@ def refine_correspondences(
         gathered = flat_dense.index_select(0, (centre_index[:, None] + window).reshape(-1)).view(-1, side * side, dim)
         descriptors = map_descriptors[ids_t[start:stop]].to(dense.dtype)
         scores = torch.bmm(gathered, descriptors[:, :, None])[:, :, 0]
-        best_score, best = scores.max(dim=1)
-        best_y, best_x = best // side, best % side
-        keep = (best_score > min_score) & (best_y > 0) & (best_y < side - 1) & (best_x > 0) & (best_x < side - 1)
+        keep, peak, best_score = window_peaks(scores.view(-1, side, side), min_score)
         if not bool(keep.any()):
             continue
-        grid = scores[keep].view(-1, side, side)
-        rows = torch.arange(len(grid), device=dense.device)
-        by, bx = best_y[keep], best_x[keep]
-        centre = grid[rows, by, bx]
-        dx = _parabola_offset(grid[rows, by, bx - 1], centre, grid[rows, by, bx + 1])
-        dy = _parabola_offset(grid[rows, by - 1, bx], centre, grid[rows, by + 1, bx])
         base = corner_t[start:stop][keep] - radius + 0.5
-        kept_points.append(torch.stack([base[:, 0] + bx + dx, base[:, 1] + by + dy], dim=1).double().cpu())
+        kept_points.append((base + peak[keep]).double().cpu())
         kept_ids.append(ids_t[start:stop][keep].cpu())
         kept_scores.append(best_score[keep].float().cpu())
     if not kept_ids:

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from .aggregation import WeightSets
 from .errors import InputFileError
+from .features.base import sample_dense
 from .progress import progress
 from .views import View, project_to_view
 
@@ -28,6 +29,10 @@ DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
 LoadImageFn = Callable[[View], torch.Tensor]
 """View -> its image (3, height, width) at the working resolution."""
+DenseFn = Callable[[torch.Tensor], torch.Tensor]
+"""image (3,H,W) float32 in [0,1] -> its dense descriptor map (D, H, W), L2-normalised along D."""
+DenseHook = Callable[[int, torch.Tensor], None]
+"""(view index, that view's dense map (D, H, W)): called once per view registration loads."""
 SAMPLE_AT = ("argmax", "centre")
 
 
@@ -48,12 +53,18 @@ def register_descriptors(
     views: Sequence[View],
     sample_at: str = "argmax",
     means: torch.Tensor | None = None,
+    dense_fn: DenseFn | None = None,
+    on_dense: DenseHook | None = None,
+    normalized: bool = True,
 ) -> torch.Tensor:
     """(M, D) float32 L2-normalised descriptors of the M Gaussians of ``weight_sets``.
 
     ``views``: the list whose positions the weight sets' view ids are; views that no entry uses are not
     loaded. ``sample_at`` "argmax" or "centre" (module docstring); "centre" needs ``means (M, 3)``, the
-    Gaussians' world centres. The result is on the weight sets' device.
+    Gaussians' world centres. With ``dense_fn`` each view's dense map is computed once, sampled
+    (``features.sample_dense``, the same numbers as DISK's ``describe``) and handed to ``on_dense`` (the point
+    refinement's window cache). ``normalized`` False returns the weighted sums before the final L2
+    normalisation. The result is on the weight sets' device.
     """
     if sample_at not in SAMPLE_AT:
         raise ValueError(f"register_descriptors: sample_at must be one of {SAMPLE_AT}, got {sample_at!r}")
@@ -86,8 +97,15 @@ def register_descriptors(
         else:
             pixels = weight_sets.pixels[entries].long()
             points = torch.stack([pixels % view.width, pixels // view.width], dim=1).float() + 0.5
-        features = F.normalize(describe_fn(image, points).to(device, torch.float32), dim=1)
+        if dense_fn is None:
+            sampled = describe_fn(image, points)
+        else:
+            dense = dense_fn(image)
+            sampled = sample_dense(dense, points)
+            if on_dense is not None:
+                on_dense(v, dense)
+        features = F.normalize(sampled.to(device, torch.float32), dim=1)
         if descriptors is None:
             descriptors = torch.zeros(len(weight_sets), features.shape[1], device=device)
         descriptors.index_add_(0, rows[entries], coefficients[entries, None] * features)
-    return F.normalize(descriptors, dim=1)
+    return F.normalize(descriptors, dim=1) if normalized else descriptors

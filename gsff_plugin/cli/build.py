@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
@@ -28,6 +30,9 @@ def register(subparsers) -> None:
     parser.add_argument("--sample-at", choices=["auto", "centre", "argmax"],
                         help="where each view's feature is sampled: the projected Gaussian centre, the paper's "
                              "argmax pixel, or auto (default: centre with DISK, whose maps get refined, else argmax)")
+    parser.add_argument("--refine-points", action=argparse.BooleanOptionalAction, default=None,
+                        help="move each map point to where its descriptor is found in its training views "
+                             "(feature-metric triangulation; needs dense descriptors, DISK)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing map folder")
     parser.set_defaults(func=run)
 
@@ -39,5 +44,6 @@ def run(args) -> int:
         args.colmap, args.images, args.gaussians, args.out, method=args.method, device=args.device,
         overwrite=args.overwrite, extractor=args.extractor, max_size=args.max_size, tau=args.tau, beta=args.beta,
         anchors=args.anchors, k=args.k, seed=args.seed, sample_at=args.sample_at,
+        refine_points=args.refine_points,
     )
     return 0

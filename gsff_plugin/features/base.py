@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 from ..errors import ExtractorError
 
@@ -67,6 +68,13 @@ class Extractor(ABC):
         """At most ``num_keypoints`` keypoints with descriptors, the strongest after the network's NMS; with
         ``with_dense`` also the dense descriptor map, where the network makes one (``has_dense_descriptors``)."""
 
+    def dense_descriptors(self, image: torch.Tensor) -> torch.Tensor:
+        """The dense descriptor map ``(D, H, W)`` float32, L2-normalised along D (channels first), of ``image``;
+        ``describe`` samples it (``sample_dense``). Only where ``has_dense_descriptors``."""
+        raise ExtractorError(
+            f"{self.name} has no dense descriptor map; use an extractor with one (disk) for point refinement"
+        )
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r})"
 
@@ -96,6 +104,23 @@ class Extractor(ABC):
         low = torch.tensor([0.5, 0.5], device=self.device)
         high = torch.tensor([width - 0.5, height - 0.5], device=self.device)
         return torch.minimum(torch.maximum(points, low), high)
+
+
+def sample_dense(dense: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Descriptors ``(P, D)`` float32, L2-normalised: ``dense (D, H, W)`` (L2-normalised along D) sampled
+    bilinearly at COLMAP ``points (P, 2)`` (exact at pixel centres; points past the outermost pixel centres take
+    the border's values), on the dense map's device."""
+    _, height, width = dense.shape
+    points = torch.as_tensor(points).to(device=dense.device, dtype=torch.float32)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"points must be (P, 2) pixel coordinates, got {tuple(points.shape)}")
+    # align_corners=False: -1 and +1 are the image borders, so grid = 2 * colmap / size - 1.
+    size = torch.tensor([width, height], device=dense.device, dtype=torch.float32)
+    grid = (2.0 * points / size - 1.0).view(1, 1, -1, 2)
+    with torch.inference_mode():
+        sampled = F.grid_sample(dense[None].float(), grid, mode="bilinear", padding_mode="border",
+                                align_corners=False)
+    return F.normalize(sampled[0, :, 0].T, dim=1).float()
 
 
 def sort_by_score(

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from . import register_extractor
-from .base import Extractor, Keypoints, packaged_weights, sort_by_score
+from .base import Extractor, Keypoints, packaged_weights, sample_dense, sort_by_score
 
 WEIGHTS = "disk-depth-save.pth"
 NMS_WINDOW = 5
@@ -43,18 +43,12 @@ class DiskExtractor(Extractor):
         heatmap, descriptors = self.model.heatmap_and_dense_descriptors(F.pad(batch, (0, pad_w, 0, pad_h)))
         return heatmap[..., :height, :width], descriptors[..., :height, :width]
 
-    def describe(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-        batch = self._batch(image)
-        height, width = batch.shape[-2:]
-        points = self._points(points, width, height)
+    def dense_descriptors(self, image: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
-            _, descriptors = self._dense(batch)
-            dense = F.normalize(descriptors, dim=1)
-            # align_corners=False: -1 and +1 are the image borders, so grid = 2 * colmap / size - 1.
-            size = torch.tensor([width, height], device=self.device, dtype=torch.float32)
-            grid = (2.0 * points / size - 1.0).view(1, 1, -1, 2)
-            sampled = F.grid_sample(dense, grid, mode="bilinear", padding_mode="border", align_corners=False)
-            return F.normalize(sampled[0, :, 0].T, dim=1).float()
+            return F.normalize(self._dense(self._batch(image))[1][0], dim=0).float()
+
+    def describe(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        return sample_dense(self.dense_descriptors(image), points)
 
     def detect(self, image: torch.Tensor, num_keypoints: int = 2048, with_dense: bool = False) -> Keypoints:
         from kornia.feature.disk.detector import heatmap_to_keypoints

@@ -1,0 +1,405 @@
+"""Feature-metric refinement of the map's 3D points: a build stage after registration.
+
+A map point starts at its Gaussian's centre, which on a real 3DGS sits off the surface by up to the Gaussian's
+extent. For each point, in the ``views`` views of its weight set with the largest weights, the point's
+registered descriptor is looked for in a ``(2 radius + 1)^2`` window of the view's dense descriptor map around
+the centre's projection (best cosine > ``min_score``, not on the window's border, parabola sub-pixel fit:
+``refinement.window_peaks``). With at least ``min_views`` such observations the point is triangulated with the
+views' poses fixed (``triangulate``): the least-squares meeting point of the viewing rays, then Gauss-Newton on
+the reprojection error; observations with a residual over ``max_residual`` px are dropped and the rest solved
+again. The point moves there when at least ``min_views`` observations stay, all under ``max_residual`` px, and
+the move is at most ``move_scale`` times its Gaussian's largest standard deviation; otherwise it keeps its
+centre. A moved point's descriptor is re-registered: the contributions of its searched views are sampled again
+at the refined point's projections (registration's softmax coefficients, the other views' contributions kept),
+and its tracks become the sub-pixel peaks (kept views) and the refined projections (its other views).
+
+Memory: the windows of descriptors are cached per (point, searched view) pair in float16 while registration
+computes each view's dense map: ``(2 radius + 1)^2 * D * 2`` bytes a pair (12.5 kB for radius 3, D 128).
+The pairs are cut, by point, into chunks of at most ``memory_mb``; the first chunk is filled during
+registration's pass (no extra network pass), each further chunk costs one more pass of the extractor over the
+views its points use. A map has at most ``anchors * children`` points whatever the size of the 3DGS: for
+3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = 1.05M pairs = 13 GB of windows,
+so 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade memory for passes); the peak memory
+is the budget plus one view's dense map.
+
+Conventions: COLMAP pixels (centre of pixel (x, y) at (x + 0.5, y + 0.5)); world-to-camera poses; undistorted
+pinhole views (``views.View``); distances in the units of the map.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .aggregation import WeightSets
+from .progress import progress
+from .refinement import CHUNK_POINTS, window_peaks
+from .registration import softmax_weights
+from .views import View, project_to_view
+
+GAUSS_NEWTON_STEPS = 5
+"""Gauss-Newton iterations of each triangulation solve (they converge in 2 to 3 from the rays' solution)."""
+
+
+@dataclass(frozen=True)
+class RefineSettings:
+    """The stage's settings (``config.BuildConfig``'s ``refine_*`` fields; module docstring)."""
+
+    views: int = 8
+    radius: int = 3
+    min_score: float = 0.75
+    min_views: int = 3
+    max_residual: float = 1.0
+    move_scale: float = 3.0
+    memory_mb: int = 2048
+
+
+@dataclass(frozen=True)
+class Pairs:
+    """The (point, view) pairs one chunk searches: ``entries (P,)`` index the weight sets' entries, ``rows (P,)``
+    the map points, ``view_ids (P,)`` the views; all int64 on the weight sets' device."""
+
+    entries: torch.Tensor
+    rows: torch.Tensor
+    view_ids: torch.Tensor
+
+
+def searched_pairs(weight_sets: WeightSets, num_views: int) -> Pairs:
+    """Per point the ``num_views`` entries of its weight set with the largest weights, as pairs sorted by point."""
+    rows = weight_sets.rows()
+    order = torch.argsort(2.0 * rows.double() - weight_sets.weights.double(), stable=True)  # weights in (0, 1]
+    rank = torch.arange(len(order), device=rows.device) - weight_sets.offsets[rows[order]]
+    entries = order[rank < num_views]
+    return Pairs(entries, rows[entries], weight_sets.view_ids[entries].long())
+
+
+def chunk_bounds(pairs: Pairs, pair_bytes: int, memory_mb: int) -> list[tuple[int, int]]:
+    """[start, stop) ranges of ``pairs`` (sorted by point) of at most ``memory_mb`` MB each, never splitting a
+    point (a chunk holds at least one point)."""
+    per_chunk = max(1, memory_mb * 2**20 // pair_bytes)
+    starts = torch.ones(len(pairs.rows), dtype=torch.bool, device=pairs.rows.device)
+    starts[1:] = pairs.rows[1:] != pairs.rows[:-1]
+    point_starts = torch.nonzero(starts)[:, 0].tolist() + [len(pairs.rows)]
+    bounds, begin = [], 0
+    for index, start in enumerate(point_starts[1:], start=1):
+        if start - begin > per_chunk and point_starts[index - 1] > begin:
+            bounds.append((begin, point_starts[index - 1]))
+            begin = point_starts[index - 1]
+    return bounds + [(begin, len(pairs.rows))] if len(pairs.rows) else []
+
+
+class WindowCache:
+    """Float16 windows ``(P, S*S, D)`` of descriptors around the centres' projections, for one chunk of pairs.
+
+    ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``; the
+    windows are allocated on the first call, ``release`` frees them); ``corners (P, 2)`` int64 is the pixel
+    (x, y) holding each projection, ``valid (P,)`` whether the point is in front of the view and its whole
+    window inside the image (only valid pairs are filled); ``seconds`` the time spent in ``collect``.
+    """
+
+    def __init__(self, pairs: Pairs, means: torch.Tensor, views: Sequence[View], radius: int, dim: int) -> None:
+        self.pairs, self.means, self.views, self.radius, self.dim = pairs, means, views, radius, dim
+        device = pairs.rows.device
+        self.windows: torch.Tensor | None = None
+        self.filled = False
+        self.seconds = 0.0
+        self.corners = torch.zeros(len(pairs.rows), 2, dtype=torch.int64, device=device)
+        self.valid = torch.zeros(len(pairs.rows), dtype=torch.bool, device=device)
+        self.by_view = [torch.nonzero(pairs.view_ids == v)[:, 0] for v in range(len(views))]
+
+    @staticmethod
+    def pair_bytes(radius: int, dim: int) -> int:
+        """Bytes one (point, view) pair's window takes."""
+        return (2 * radius + 1) ** 2 * dim * 2
+
+    def release(self) -> None:
+        self.windows = None
+
+    def needed_views(self) -> list[int]:
+        return [v for v, ids in enumerate(self.by_view) if len(ids)]
+
+    def collect(self, view_index: int, dense: torch.Tensor) -> None:
+        clock = time.perf_counter()
+        self.filled = True
+        ids = self.by_view[view_index]
+        if not len(ids):
+            return
+        if self.windows is None:
+            side = 2 * self.radius + 1
+            self.windows = torch.zeros(len(self.pairs.rows), side * side, self.dim, dtype=torch.float16,
+                                       device=self.pairs.rows.device)
+        dim, height, width = dense.shape
+        r = self.radius
+        pixels, depth = project_to_view(self.means[self.pairs.rows[ids]], self.views[view_index])
+        corner = torch.floor(torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)).long()
+        ok = (depth > 0) & (corner[:, 0] >= r) & (corner[:, 0] < width - r) & (corner[:, 1] >= r) & (
+            corner[:, 1] < height - r
+        )
+        ids, corner = ids[ok.to(ids.device)], corner[ok].to(ids.device)
+        offsets = torch.arange(-r, r + 1, device=dense.device)
+        window = (offsets[:, None] * width + offsets[None, :]).reshape(-1)
+        flat = dense.reshape(dim, height * width)
+        for start in range(0, len(ids), CHUNK_POINTS):
+            stop = start + CHUNK_POINTS
+            centre = (corner[start:stop, 1] * width + corner[start:stop, 0]).to(dense.device)
+            gathered = flat[:, (centre[:, None] + window).reshape(-1)].T.reshape(-1, window.numel(), dim)
+            self.windows[ids[start:stop]] = gathered.to(self.windows.device, torch.float16)
+        self.corners[ids] = corner
+        self.valid[ids] = True
+        self.seconds += time.perf_counter() - clock
+
+
+def make_caches(
+    weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], settings: RefineSettings, dim: int
+) -> list[WindowCache]:
+    """One (unfilled, unallocated) cache per chunk of the searched pairs, each within ``settings.memory_mb``."""
+    pairs = searched_pairs(weight_sets, settings.views)
+    bounds = chunk_bounds(pairs, WindowCache.pair_bytes(settings.radius, dim), settings.memory_mb)
+    return [
+        WindowCache(Pairs(pairs.entries[a:b], pairs.rows[a:b], pairs.view_ids[a:b]), means, views,
+                    settings.radius, dim)
+        for a, b in bounds
+    ]
+
+
+def window_bilinear(windows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    """Descriptors ``(P, D)`` float32, L2-normalised: ``windows (P, S*S, D)`` sampled bilinearly at ``position
+    (P, 2)`` (x, y) in window pixels from the top-left entry, clamped to [0, S - 1]."""
+    side = int(round(windows.shape[1] ** 0.5))
+    position = position.float().clamp(0, side - 1)
+    low = position.floor().clamp(max=side - 2).long()
+    frac = position - low
+    rows = torch.arange(len(windows), device=windows.device)
+
+    def at(dx: int, dy: int) -> torch.Tensor:
+        return windows[rows, (low[:, 1] + dy) * side + low[:, 0] + dx].float()
+
+    fx, fy = frac[:, :1], frac[:, 1:]
+    value = (1 - fy) * ((1 - fx) * at(0, 0) + fx * at(1, 0)) + fy * ((1 - fx) * at(0, 1) + fx * at(1, 1))
+    return F.normalize(value, dim=1)
+
+
+def triangulate(
+    observations: torch.Tensor, mask: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor,
+    start: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """World points ``(N, 3)`` float64 minimising the squared reprojection error of ``observations (N, V, 2)``
+    (COLMAP pixels) where ``mask (N, V)``, in views with intrinsics ``K (N, V, 3, 3)`` and world-to-camera
+    poses ``cam_from_world (N, V, 4, 4)``. Starts from the least-squares meeting point of the viewing rays (or
+    ``start (N, 3)``), then ``GAUSS_NEWTON_STEPS`` Gauss-Newton steps. Points need >= 2 observations."""
+    w = mask.double()[..., None, None]
+    rotation, translation = cam_from_world[..., :3, :3], cam_from_world[..., :3, 3]
+    if start is None:
+        homogeneous = torch.cat([observations, torch.ones_like(observations[..., :1])], dim=-1)
+        rays = torch.linalg.solve(K, homogeneous[..., None])
+        directions = F.normalize((rotation.transpose(-1, -2) @ rays)[..., 0], dim=-1)
+        centres = -(rotation.transpose(-1, -2) @ translation[..., None])[..., 0]
+        eye = torch.eye(3, dtype=torch.float64, device=K.device)
+        projector = w * (eye - directions[..., :, None] * directions[..., None, :])
+        start = torch.linalg.solve(projector.sum(1) + 1e-9 * eye, (projector @ centres[..., None]).sum(1))[..., 0]
+    point = start.double()
+    for _ in range(GAUSS_NEWTON_STEPS):
+        residual, jacobian = _reprojection(point, observations, K, rotation, translation)
+        hessian = (w * jacobian.transpose(-1, -2) @ jacobian).sum(1)
+        gradient = (w * jacobian.transpose(-1, -2) @ residual[..., None]).sum(1)
+        damping = 1e-9 * hessian.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * torch.eye(3, device=K.device)
+        point = point + torch.linalg.solve(hessian + damping, gradient)[..., 0]
+    return point
+
+
+def _reprojection(point, observations, K, rotation, translation):
+    """Residuals ``observation - projection (N, V, 2)`` and their Jacobians d projection / d point ``(N, V, 2, 3)``."""
+    in_camera = (rotation @ point[:, None, :, None])[..., 0] + translation
+    image = (K @ in_camera[..., None])[..., 0]
+    depth = image[..., 2:].clamp(min=1e-12)
+    projected = image[..., :2] / depth
+    zero = torch.zeros_like(depth)
+    one = torch.ones_like(depth)
+    d_projection = torch.stack([torch.cat([one, zero, -projected[..., :1]], -1),
+                                torch.cat([zero, one, -projected[..., 1:]], -1)], dim=-2) / depth[..., None]
+    return observations - projected, d_projection @ K @ rotation
+
+
+def residuals(point: torch.Tensor, observations: torch.Tensor, K: torch.Tensor, cam_from_world: torch.Tensor):
+    """Reprojection errors ``(N, V)`` in px of ``point (N, 3)`` against ``observations (N, V, 2)``."""
+    residual, _ = _reprojection(point.double(), observations, K, cam_from_world[..., :3, :3],
+                                cam_from_world[..., :3, 3])
+    return residual.norm(dim=-1)
+
+
+@dataclass(frozen=True)
+class RefinedPoints:
+    """The stage's result: ``xyz (M, 3)`` float64, ``descriptor_sums (M, D)`` (re-registered, not normalised),
+    ``pixels`` per weight-set entry ``(E, 2)`` float64 COLMAP (the tracks), ``moved (M,) bool`` and ``stats``."""
+
+    xyz: torch.Tensor
+    descriptor_sums: torch.Tensor
+    pixels: torch.Tensor
+    moved: torch.Tensor
+    stats: dict
+
+
+def refine_points(
+    weight_sets: WeightSets,
+    means: torch.Tensor,
+    extents: torch.Tensor,
+    descriptor_sums: torch.Tensor,
+    pixels: torch.Tensor,
+    views: Sequence[View],
+    caches: Sequence[WindowCache],
+    dense_for_view: Callable[[int], torch.Tensor],
+    settings: RefineSettings,
+) -> RefinedPoints:
+    """Refine the points ``means (M, 3)`` (module docstring) from their chunks' ``caches`` (``make_caches``); a
+    cache that is not filled yet (no ``collect`` called) is filled by a pass of ``dense_for_view(view index) ->
+    (D, H, W)`` over its views. ``extents (M,)``: each Gaussian's largest standard deviation;
+    ``descriptor_sums (M, D)``: registration's un-normalised sums; ``pixels (E, 2)``: the weight sets' tracks
+    (argmax pixel centres)."""
+    coefficients = softmax_weights(weight_sets)
+    xyz, sums, pixels = means.double().clone(), descriptor_sums.clone(), pixels.double().clone()
+    moved = torch.zeros(len(means), dtype=torch.bool, device=means.device)
+    record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
+    for index, cache in enumerate(caches):
+        if not cache.filled:
+            for v in progress(cache.needed_views(), desc=f"point refinement pass {index + 1}", unit="view"):
+                cache.collect(v, dense_for_view(v))
+        if cache.windows is not None:
+            _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums, pixels, moved, record)
+        cache.release()
+    displacement = (xyz - means.double()).norm(dim=1)[moved].cpu().numpy()
+    before, after = (np.concatenate(record[k]) if record[k] else np.zeros(0) for k in ("before", "after"))
+    stats = {
+        "points": len(means), "points_moved": int(moved.sum()), "passes_over_views": len(caches),
+        "searched_pairs": record["searched_pairs"], "found_pairs": record["found_pairs"],
+        "displacement_median": float(np.median(displacement)) if len(displacement) else 0.0,
+        "displacement_p90": float(np.percentile(displacement, 90)) if len(displacement) else 0.0,
+        "residual_px_before_median": float(np.median(before)) if len(before) else 0.0,
+        "residual_px_after_median": float(np.median(after)) if len(after) else 0.0,
+    }
+    return RefinedPoints(xyz, sums, pixels, moved, stats)
+
+
+def _view_tensors(views: Sequence[View], device) -> tuple[torch.Tensor, torch.Tensor]:
+    K = torch.as_tensor(np.stack([v.K for v in views]), dtype=torch.float64, device=device)
+    pose = torch.as_tensor(np.stack([v.cam_from_world for v in views]), dtype=torch.float64, device=device)
+    return K, pose
+
+
+def _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums, pixels, moved, record) -> None:
+    """Search, triangulate, bound, re-register and re-track the points of one filled cache (in place)."""
+    pairs, r = cache.pairs, settings.radius
+    side = 2 * r + 1
+    device = xyz.device
+    rows = pairs.rows
+    # 1. the sub-pixel peak of the registered descriptor in each valid window
+    descriptors = F.normalize(sums, dim=1)
+    found = torch.zeros(len(rows), dtype=torch.bool, device=device)
+    peaks = torch.zeros(len(rows), 2, dtype=torch.float64, device=device)
+    for start in range(0, len(rows), CHUNK_POINTS):
+        part = slice(start, start + CHUNK_POINTS)
+        scores = torch.bmm(cache.windows[part].float(), descriptors[rows[part], :, None])[..., 0]
+        keep, offsets, _ = window_peaks(scores.view(-1, side, side), settings.min_score)
+        found[part] = keep & cache.valid[part]
+        peaks[part] = (cache.corners[part] - r + 0.5).double() + offsets.double()
+    record["searched_pairs"] += int(cache.valid.sum())
+    record["found_pairs"] += int(found.sum())
+    # 2. points with enough observations, padded to (N, V)
+    count = torch.zeros(len(xyz), dtype=torch.long, device=device).index_add_(0, rows, found.long())
+    candidates = torch.nonzero(count >= settings.min_views)[:, 0]
+    if not len(candidates):
+        return
+    slot = torch.full((len(xyz),), -1, dtype=torch.long, device=device)
+    slot[candidates] = torch.arange(len(candidates), device=device)
+    first = torch.zeros(len(xyz) + 1, dtype=torch.long, device=device)
+    first[1:] = torch.cumsum(torch.bincount(rows, minlength=len(xyz)), 0)
+    column = torch.arange(len(rows), device=device) - first[rows]
+    use = found & (slot[rows] >= 0)
+    at = (slot[rows[use]], column[use])
+    shape = (len(candidates), settings.views)
+    observations = torch.zeros(*shape, 2, dtype=torch.float64, device=device)
+    mask = torch.zeros(shape, dtype=torch.bool, device=device)
+    view_ids = torch.zeros(shape, dtype=torch.long, device=device)
+    pair_index = torch.zeros(shape, dtype=torch.long, device=device)
+    observations[at], mask[at], view_ids[at] = peaks[use], True, pairs.view_ids[use]
+    pair_index[at] = torch.nonzero(use)[:, 0]
+    all_K, all_pose = _view_tensors(cache.views, device)
+    K, pose = all_K[view_ids], all_pose[view_ids]
+    centres = xyz[candidates]
+    # 3. triangulate, drop the outlying observations, solve again from the first solution
+    point = triangulate(observations, mask, K, pose)
+    inliers = mask & (residuals(point, observations, K, pose) < settings.max_residual)
+    enough = inliers.sum(1) >= settings.min_views
+    point = torch.where(enough[:, None], triangulate(observations, torch.where(enough[:, None], inliers, mask), K, pose,
+                                                     point), point)
+    error = residuals(point, observations, K, pose)
+    inliers = inliers & (error < settings.max_residual)
+    bound = settings.move_scale * extents[candidates].double()
+    accept = (
+        enough & (inliers.sum(1) >= settings.min_views) & ((point - centres).norm(dim=1) <= bound)
+        & torch.isfinite(point).all(1)
+    )
+    before = residuals(centres, observations, K, pose)
+    record["before"].append(before[inliers & accept[:, None]].cpu().numpy())
+    record["after"].append(error[inliers & accept[:, None]].cpu().numpy())
+    # 4. move, re-register the searched views' contributions, re-track
+    targets = candidates[accept]
+    new_point = point[accept]
+    keep = inliers[accept]
+    xyz[targets] = new_point
+    moved[targets] = True
+    _reregister(cache, targets, new_point, coefficients, sums)
+    _retrack(weight_sets, cache.views, targets, new_point, pixels)
+    chosen = pair_index[accept][keep]
+    pixels[pairs.entries[chosen]] = observations[accept][keep]
+
+
+def _reregister(cache, targets, new_point, coefficients, sums) -> None:
+    """Replace, in ``sums``, each searched view's contribution to the moved points ``targets`` by the window's
+    descriptor at the refined projection (views whose window does not hold it keep theirs)."""
+    pairs, r = cache.pairs, cache.radius
+    side = 2 * r + 1
+    slot = torch.full((len(sums),), -1, dtype=torch.long, device=sums.device)
+    slot[targets] = torch.arange(len(targets), device=sums.device)
+    ids = torch.nonzero(cache.valid & (slot[pairs.rows] >= 0))[:, 0]
+    if not len(ids):
+        return
+    all_K, all_pose = _view_tensors(cache.views, sums.device)
+    K, pose = all_K[pairs.view_ids[ids]], all_pose[pairs.view_ids[ids]]
+    means = cache.means[pairs.rows[ids]].double()
+    base = (cache.corners[ids] - r).double()
+    old = _project(means, K, pose) - 0.5 - base
+    new = _project(new_point[slot[pairs.rows[ids]]], K, pose) - 0.5 - base
+    inside = ((new >= 0) & (new <= side - 1)).all(1)
+    ids, old, new = ids[inside], old[inside], new[inside]
+    weight = coefficients[pairs.entries[ids], None]
+    change = weight * (window_bilinear(cache.windows[ids], new) - window_bilinear(cache.windows[ids], old))
+    sums.index_add_(0, pairs.rows[ids], change.to(sums.dtype))
+
+
+def _project(points: torch.Tensor, K: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """COLMAP pixels ``(P, 2)`` of ``points (P, 3)`` in views ``K (P, 3, 3)``, ``pose (P, 4, 4)``."""
+    image = (K @ ((pose[:, :3, :3] @ points[..., None])[..., 0] + pose[:, :3, 3])[..., None])[..., 0]
+    return image[:, :2] / image[:, 2:].clamp(min=1e-12)
+
+
+def _retrack(weight_sets, views, targets, new_point, pixels) -> None:
+    """Every weight-set entry of the moved points ``targets``: the refined point's projection in that view
+    (clamped into the image; entries behind the view keep their pixel). The kept peaks overwrite them after."""
+    rows = weight_sets.rows()
+    slot = torch.full((len(weight_sets),), -1, dtype=torch.long, device=pixels.device)
+    slot[targets] = torch.arange(len(targets), device=pixels.device)
+    entries = torch.nonzero(slot[rows] >= 0)[:, 0]
+    view_ids = weight_sets.view_ids[entries].long()
+    all_K, all_pose = _view_tensors(views, pixels.device)
+    points = new_point[slot[rows[entries]]]
+    in_camera = (all_pose[view_ids, :3, :3] @ points[..., None])[..., 0] + all_pose[view_ids, :3, 3]
+    projected = _project(points, all_K[view_ids], all_pose[view_ids])
+    size = torch.as_tensor([[v.width, v.height] for v in views], dtype=torch.float64, device=pixels.device)
+    ahead = in_camera[:, 2] > 0
+    entries, projected = entries[ahead], projected[ahead]
+    pixels[entries] = torch.minimum(projected.clamp(min=0.0), size[view_ids[ahead]])

@@ -1,0 +1,248 @@
+"""Point refinement (gsff_plugin.point_refinement) on a plane of known geometry seen by an analytic descriptor field.
+
+The surface is the plane Z = DEPTH; every view's dense map is, at each pixel centre, the descriptor of the plane
+point its ray meets: random Fourier features of (X, Y), so a plane point has the same descriptor in every view
+and nowhere else near it. Map points are plane points pushed off the plane towards the cameras by OFFSET; the
+refinement must bring them back onto it.
+"""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from gsff_plugin.aggregation import WeightSets
+from gsff_plugin.build import map_from_selection
+from gsff_plugin.config import BuildConfig
+from gsff_plugin.features.base import Extractor, sample_dense
+from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.point_refinement import chunk_bounds, searched_pairs, triangulate
+from gsff_plugin.sampling import Selection
+from gsff_plugin.views import View, project_to_view
+
+WIDTH, HEIGHT, FOCAL = 128, 96, 100.0
+DEPTH, OFFSET, DIM = 2.0, 0.15, 48
+K = np.array([[FOCAL, 0, WIDTH / 2], [0, FOCAL, HEIGHT / 2], [0, 0, 1.0]])
+RNG = np.random.default_rng(3)
+FREQUENCIES = torch.from_numpy(RNG.normal(size=(DIM, 2)) * 22.0)  # wavelengths about 10 px on the plane
+PHASES = torch.from_numpy(RNG.uniform(0, 2 * np.pi, DIM))
+
+
+def make_views() -> list[View]:
+    """Six views at off-grid positions, each looking at the plane point (0, 0, DEPTH)."""
+    views = []
+    centres = [(-0.53, -0.37, 0.05), (-0.47, 0.41, -0.08), (0.02, -0.43, 0.11), (0.07, 0.38, 0.0),
+               (0.49, -0.35, -0.04), (0.56, 0.44, 0.09)]
+    for index, centre in enumerate(np.array(centres)):
+        forward = np.array([0.0, 0.0, DEPTH]) - centre
+        forward /= np.linalg.norm(forward)
+        right = np.cross([0.0, 1.0, 0.0], forward)
+        right /= np.linalg.norm(right)
+        rotation = np.stack([right, np.cross(forward, right), forward])
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rotation, -rotation @ centre
+        views.append(View(f"v{index}.png", f"v{index}.png", K, pose, WIDTH, HEIGHT))
+    return views
+
+
+def plane_descriptors(xy: torch.Tensor) -> torch.Tensor:
+    return F.normalize(torch.cos(xy.double() @ FREQUENCIES.T + PHASES), dim=-1).float()
+
+
+class PlaneExtractor(Extractor):
+    """Dense maps of the plane; the image's first value names its view (``load``)."""
+
+    name, dim, has_dense_descriptors = "plane", DIM, True
+
+    def __init__(self, views):
+        super().__init__("cpu")
+        self.views = views
+
+    def dense_descriptors(self, image):
+        view = self.views[int(round(float(image[0, 0, 0]) * 100))]
+        ys, xs = torch.meshgrid(torch.arange(HEIGHT) + 0.5, torch.arange(WIDTH) + 0.5, indexing="ij")
+        rays = torch.stack([xs, ys, torch.ones_like(xs)], -1).double() @ torch.from_numpy(np.linalg.inv(K)).T
+        centre = torch.from_numpy(view.camera_center)
+        rays = rays @ torch.from_numpy(view.cam_from_world[:3, :3])  # to world directions
+        hits = centre[:2] + rays[..., :2] * (DEPTH - centre[2]) / rays[..., 2:]
+        return plane_descriptors(hits).permute(2, 0, 1).contiguous()
+
+    def describe(self, image, points):
+        return sample_dense(self.dense_descriptors(image), points)
+
+    def detect(self, image, num_keypoints=2048, with_dense=False):
+        raise NotImplementedError
+
+
+def load(views):
+    return lambda view: torch.full((3, HEIGHT, WIDTH), views.index(view) / 100)
+
+
+def make_selection(views, surface, extents, view_lists):
+    """Gaussians at ``surface`` points moved OFFSET towards the cameras, seen in ``view_lists`` (weights fall with
+    the list position); the argmax pixel is the centre's projection."""
+    means = surface - torch.tensor([0.0, 0.0, OFFSET], dtype=torch.float64)
+    entries = [(n, v) for n, ids in enumerate(view_lists) for v in ids]
+    rows = torch.tensor([n for n, _ in entries])
+    view_ids = torch.tensor([v for _, v in entries], dtype=torch.int32)
+    pixels = torch.zeros(len(entries), dtype=torch.int32)
+    for v in range(len(views)):
+        at = view_ids == v
+        xy = project_to_view(means[rows[at]], views[v])[0].floor().long()
+        pixels[at] = (xy[:, 1] * WIDTH + xy[:, 0]).int()
+    counts = torch.bincount(rows, minlength=len(surface))
+    offsets = torch.cat([torch.zeros(1, dtype=torch.int64), torch.cumsum(counts, 0)])
+    weights = torch.tensor([0.9 - 0.05 * i for ids in view_lists for i in range(len(ids))])
+    sets = WeightSets(offsets, view_ids, weights, pixels, counts, torch.full((len(surface),), 0.5))
+    number = len(surface)
+    gaussians = Gaussians(
+        means=means.float(), quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(number, 1),
+        log_scales=torch.log(extents.float())[:, None].repeat(1, 3), opacity_logits=torch.zeros(number),
+        sh=torch.zeros(number, 1, 3),
+    )
+    return Selection(gaussians, sets, torch.full((number,), -1), torch.arange(number), {}, {})
+
+
+def build(views, surface, extents, view_lists, **settings):
+    selection = make_selection(views, surface, extents, view_lists)
+    config = BuildConfig(refine_points=True, **settings)
+    return map_from_selection(selection, views, PlaneExtractor(views), load(views), {}, WIDTH, sample_at="centre",
+                              refine=config.refine_settings())
+
+
+@pytest.fixture(scope="module")
+def scene():
+    views = make_views()
+    grid = torch.stack(torch.meshgrid(torch.linspace(-0.25, 0.25, 6), torch.linspace(-0.18, 0.18, 5),
+                                      indexing="ij"), -1).reshape(-1, 2).double()
+    surface = torch.cat([grid, torch.full((len(grid), 1), DEPTH, dtype=torch.float64)], 1)
+    return views, surface
+
+
+def test_displaced_centres_return_to_the_surface(scene):
+    views, surface = scene
+    gsff_map = build(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
+    stats = gsff_map.stats["point_refinement"]
+    assert stats["points_moved"] == len(surface)
+    off_plane = np.abs(gsff_map.xyz[:, 2] - DEPTH)
+    # Started OFFSET = 0.15 off; back within 0.02, median 0.004 (0.1 px of parallax at a 1 unit baseline).
+    assert off_plane.max() < 0.02 and np.median(off_plane) < 0.004, off_plane
+    # Sideways they move by about what the views' average parallax shifts the registered descriptor: up to
+    # |X - mean camera| OFFSET / (DEPTH - OFFSET) = 0.025 at the grid's corners.
+    assert np.abs(gsff_map.xyz[:, :2] - surface[:, :2].numpy()).max() < 0.04
+    assert stats["residual_px_after_median"] < 0.25 and stats["residual_px_before_median"] > 1.5
+    # The tracks are the refined observations: they reproject within a pixel.
+    obs = gsff_map.observations
+    for entry, (row, view) in enumerate(zip(obs.point_rows, obs.view_ids, strict=True)):
+        pixel = project_to_view(torch.from_numpy(gsff_map.xyz[row : row + 1]), views[view])[0][0].numpy()
+        assert np.linalg.norm(pixel - obs.pixels_xy[entry]) < 1.0
+    # The descriptor is re-registered at the refined projections: that of the plane point the map point is at.
+    truth = plane_descriptors(torch.from_numpy(gsff_map.xyz[:, :2])).numpy()
+    cosine = np.sum(truth * gsff_map.descriptors, axis=1)
+    assert cosine.min() > 0.95 and np.median(cosine) > 0.995
+
+
+def test_points_with_few_views_or_a_small_extent_stay(scene):
+    views, surface = scene
+    view_lists = [[2]] * 5 + [[1, 4]] * 5 + [list(range(6))] * (len(surface) - 10)
+    extents = torch.full((len(surface),), 0.1)
+    extents[10:15] = 0.01  # move bound 3 x 0.01 = 0.03 < OFFSET
+    gsff_map = build(views, surface, extents, view_lists)
+    centres = (surface - torch.tensor([0.0, 0.0, OFFSET], dtype=torch.float64)).numpy()
+    still = np.abs(gsff_map.xyz - centres).max(axis=1) < 1e-6
+    assert still[:15].all() and not still[15:].any()
+    assert gsff_map.stats["point_refinement"]["points_moved"] == len(surface) - 15
+    # Unmoved points keep their argmax-pixel tracks.
+    obs = gsff_map.observations
+    for entry in np.nonzero(obs.point_rows < 15)[0]:
+        pixel = project_to_view(torch.from_numpy(centres[obs.point_rows[entry]][None]), views[obs.view_ids[entry]])[0]
+        np.testing.assert_allclose(obs.pixels_xy[entry], np.floor(pixel[0].numpy()) + 0.5)
+
+
+def test_a_small_memory_budget_gives_the_same_points_in_more_passes(scene):
+    views, surface = scene
+    lists = [list(range(6))] * len(surface)
+    extents = torch.full((len(surface),), 0.1)
+    one = build(views, surface, extents, lists, refine_radius=10)  # 42 kB a pair: 24 pairs = 4 points a MB
+    several = build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1)
+    assert one.stats["point_refinement"]["passes_over_views"] == 1
+    assert several.stats["point_refinement"]["passes_over_views"] == 8
+    assert several.stats["point_refinement"]["points_moved"] == one.stats["point_refinement"]["points_moved"] > 20
+    np.testing.assert_allclose(several.xyz, one.xyz, atol=1e-9)
+    np.testing.assert_allclose(several.descriptors, one.descriptors, atol=1e-6)
+
+
+def test_triangulation_recovers_a_point_from_exact_projections():
+    views = make_views()
+    point = torch.tensor([[0.1, -0.05, 1.7]], dtype=torch.float64)
+    Ks = torch.from_numpy(np.stack([v.K for v in views]))[None]
+    poses = torch.from_numpy(np.stack([v.cam_from_world for v in views]))[None]
+    observations = torch.stack([project_to_view(point, v)[0][0] for v in views])[None]
+    mask = torch.ones(1, len(views), dtype=torch.bool)
+    np.testing.assert_allclose(triangulate(observations, mask, Ks, poses).numpy(), point.numpy(), atol=1e-9)
+
+
+def test_searched_pairs_take_the_largest_weights_and_chunks_keep_points_whole():
+    sets = WeightSets(
+        offsets=torch.tensor([0, 3, 4, 8]), view_ids=torch.tensor([0, 1, 2, 0, 0, 1, 2, 3], dtype=torch.int32),
+        weights=torch.tensor([0.2, 0.9, 0.5, 0.3, 0.1, 0.4, 0.8, 0.6]), pixels=torch.zeros(8, dtype=torch.int32),
+        counts=torch.tensor([3, 1, 4]), psi=torch.zeros(3),
+    )
+    pairs = searched_pairs(sets, 2)
+    assert pairs.entries.tolist() == [1, 2, 3, 6, 7]
+    assert pairs.rows.tolist() == [0, 0, 1, 2, 2]
+    assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=2) == [(0, 2), (2, 3), (3, 5)]
+    assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=1) == [(0, 2), (2, 3), (3, 5)]
+    assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=3) == [(0, 3), (3, 5)]
+
+
+def test_refined_tracks_are_the_exported_model_and_features(scene, tmp_path):
+    """The map folder stays a drop-in for hloc's localize_sfm: every point3D's track names keypoints of
+    features.h5 (hloc = COLMAP - 0.5) that hold the refined observations, and the refined point reprojects
+    onto them."""
+    import h5py
+    import pycolmap
+    from gsff_plugin.adapters.map_io import write_map
+
+    views, surface = scene
+    gsff_map = build(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
+    folder = write_map(gsff_map, tmp_path / "map")
+    rec = pycolmap.Reconstruction(folder / "sparse")
+    row_of = {int(i): r for r, i in enumerate(gsff_map.point_ids)}
+    obs = gsff_map.observations
+    expected = {(int(gsff_map.point_ids[r]), views[v].name): xy
+                for r, v, xy in zip(obs.point_rows, obs.view_ids, obs.pixels_xy, strict=True)}
+    seen = 0
+    with h5py.File(folder / "features.h5", "r") as features:
+        for point_id, point in rec.points3D.items():
+            np.testing.assert_allclose(point.xyz, gsff_map.xyz[row_of[point_id]], atol=0)
+            for element in point.track.elements:
+                image = rec.image(element.image_id)
+                keypoint = features[image.name]["keypoints"][element.point2D_idx] + 0.5
+                assert image.points2D[element.point2D_idx].point3D_id == point_id
+                np.testing.assert_allclose(keypoint, expected[(point_id, image.name)], atol=1e-4)
+                view = views[element.image_id - 1]
+                pixel = project_to_view(torch.from_numpy(point.xyz[None]), view)[0][0].numpy()
+                assert np.linalg.norm(pixel - keypoint) < 1.0
+                seen += 1
+    assert seen == len(obs) and rec.num_points3D() == len(surface)
+
+
+def test_cli_flags_and_settings_reach_the_build(monkeypatch):
+    import gsff_plugin.build as build_module
+    from gsff_plugin.cli import build_parser
+    from gsff_plugin.errors import InvalidConfigError
+
+    seen = {}
+    monkeypatch.setattr(build_module, "build_map", lambda *args, **kwargs: seen.update(kwargs))
+    common = ["build", "--colmap", "c", "--images", "i", "--gaussians", "g.ply", "--out", "o"]
+    for flag, expected in (["--refine-points"], True), (["--no-refine-points"], False), ([], None):
+        args = build_parser().parse_args(common + flag)
+        assert args.func(args) == 0 and seen["refine_points"] is expected
+    config = BuildConfig.preset("split", refine_points=True, refine_views=5, refine_move_scale=2.0)
+    assert config.refine_settings().views == 5 and config.refine_settings().move_scale == 2.0
+    assert BuildConfig.from_dict(config.to_dict()) == config
+    for bad in ({"refine_points": "yes"}, {"refine_min_views": 1}, {"refine_move_scale": 0.0},
+                {"refine_radius": 0}):
+        with pytest.raises(InvalidConfigError):
+            BuildConfig(**bad)
