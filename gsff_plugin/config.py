@@ -9,12 +9,14 @@ Presets (``BuildConfig.preset(name, **overrides)``):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from .errors import InvalidConfigError
 from .features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
 from .features.base import MIN_IMAGE_SIZE
+from .point_refinement import RefineSettings
 from .raster.weights import BACKENDS
 from .registration import SAMPLE_AT
 from .splitting import check_beta
@@ -71,6 +73,24 @@ class BuildConfig:
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})
+    refine_points: bool = field(default=False, metadata={
+        "help": "move each map point to where its descriptor is found in its training views (feature-metric "
+                "triangulation, point_refinement; needs dense descriptors, DISK)"})
+    refine_views: int = field(default=8, metadata={
+        "help": "point refinement: views searched per point, those of its largest composition weights"})
+    refine_radius: int = field(default=3, metadata={
+        "help": "point refinement: search window half-size around the centre's projection, px"})
+    refine_min_score: float = field(default=0.75, metadata={
+        "help": "point refinement: smallest cosine of a found observation"})
+    refine_min_views: int = field(default=3, metadata={
+        "help": "point refinement: observations a point needs to be triangulated (fewer: it keeps its centre)"})
+    refine_max_residual: float = field(default=1.0, metadata={
+        "help": "point refinement: largest reprojection error of a kept observation, px"})
+    refine_move_scale: float = field(default=3.0, metadata={
+        "help": "point refinement: largest move, in units of the Gaussian's largest standard deviation"})
+    refine_memory_mb: int = field(default=2048, metadata={
+        "help": "point refinement: memory budget of the cached descriptor windows, MB (more needs more passes "
+                "over the views)"})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -86,6 +106,13 @@ class BuildConfig:
             )
         if not isinstance(self.allow_misaligned, bool):
             raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
+        check_integers(self, {"refine_views": 1, "refine_radius": 1, "refine_min_views": 2, "refine_memory_mb": 1})
+        if not isinstance(self.refine_points, bool):
+            raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True or False")
+        for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise InvalidConfigError(f"{name} = {value!r} must be a positive number")
         if self.sample_at not in ("auto", *SAMPLE_AT):
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
@@ -116,6 +143,14 @@ class BuildConfig:
         if unknown:
             raise InvalidConfigError(f"unknown build setting(s) {unknown}; known settings: {sorted(known)}")
         return BuildConfig(**values)
+
+    def refine_settings(self) -> RefineSettings:
+        """The point refinement's settings (the ``refine_*`` fields)."""
+        return RefineSettings(
+            views=self.refine_views, radius=self.refine_radius, min_score=self.refine_min_score,
+            min_views=self.refine_min_views, max_residual=self.refine_max_residual,
+            move_scale=self.refine_move_scale, memory_mb=self.refine_memory_mb,
+        )
 
     def __str__(self) -> str:
         width = max(len(f.name) for f in fields(self))

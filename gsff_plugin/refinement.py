@@ -74,6 +74,27 @@ def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tens
     return (0.5 * (left - right) / curvature).clamp(-0.5, 0.5)
 
 
+def window_peaks(scores: torch.Tensor, min_score: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The sub-pixel maxima of score windows ``scores (N, S, S)`` (row-major: ``scores[:, dy, dx]``).
+
+    Returns ``keep (N,) bool`` (best score > ``min_score`` and not on the window's border), ``offsets (N, 2)``
+    float32 (x, y) of the maximum in window pixels from the top-left entry (best entry plus the parabola fit
+    along x and along y, at most half a pixel each way; meaningful where ``keep``) and ``best (N,)`` the best
+    scores. Shared by the query-side refinement and the map-point refinement (``point_refinement``).
+    """
+    side = scores.shape[1]
+    best_score, best = scores.reshape(len(scores), -1).max(dim=1)
+    by, bx = best // side, best % side
+    keep = (best_score > min_score) & (by > 0) & (by < side - 1) & (bx > 0) & (bx < side - 1)
+    rows = torch.arange(len(scores), device=scores.device)
+    cy, cx = by.clamp(1, side - 2), bx.clamp(1, side - 2)
+    centre = scores[rows, cy, cx]
+    dx = _parabola_offset(scores[rows, cy, cx - 1], centre, scores[rows, cy, cx + 1])
+    dy = _parabola_offset(scores[rows, cy - 1, cx], centre, scores[rows, cy + 1, cx])
+    offsets = torch.stack([bx + torch.where(keep, dx, 0), by + torch.where(keep, dy, 0)], dim=1).float()
+    return keep, offsets, best_score
+
+
 def refine_correspondences(
     dense: torch.Tensor,
     xyz: np.ndarray,
@@ -173,16 +194,8 @@ def _window_scores(dense: torch.Tensor, map_descriptors: torch.Tensor, point_ids
 def _best_in_windows(scores: torch.Tensor, corner: torch.Tensor, ids: torch.Tensor, radius: int,
                      min_score: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The kept points of windows ``scores (P, side^2)`` around pixels ``corner (P, 2)``: their refined COLMAP
-    pixels ``(K, 2)``, ids ``(K,)`` and best cosines ``(K,)`` (the module docstring's rule)."""
+    pixels ``(K, 2)``, ids ``(K,)`` and best cosines ``(K,)`` (the module docstring's rule, ``window_peaks``)."""
     side = 2 * radius + 1
-    best_score, best = scores.max(dim=1)
-    best_y, best_x = best // side, best % side
-    keep = (best_score > min_score) & (best_y > 0) & (best_y < side - 1) & (best_x > 0) & (best_x < side - 1)
-    grid = scores[keep].view(-1, side, side)
-    rows = torch.arange(len(grid), device=scores.device)
-    by, bx = best_y[keep], best_x[keep]
-    centre = grid[rows, by, bx]
-    dx = _parabola_offset(grid[rows, by, bx - 1], centre, grid[rows, by, bx + 1])
-    dy = _parabola_offset(grid[rows, by - 1, bx], centre, grid[rows, by + 1, bx])
+    keep, peak, best_score = window_peaks(scores.view(-1, side, side), min_score)
     base = corner[keep] - radius + 0.5
-    return torch.stack([base[:, 0] + bx + dx, base[:, 1] + by + dy], dim=1), ids[keep], best_score[keep]
+    return base + peak[keep], ids[keep], best_score[keep]
