@@ -138,7 +138,7 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     from gsff_plugin.eval.metrics import compute_errors, summarize
 
     from gsff_plugin.pipelines.build import build_map
-    from gsff_plugin.pipelines.localize import localize
+    from gsff_plugin.pipelines.localize import LocalizerConfig, localize
     from gsff_plugin.synthetic import make_scene
 
     on_gpu = device_name == "cuda"
@@ -162,8 +162,10 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     target_row("build", f"whole build ({len(gsff_map):,} map points)", f"{total:.1f} s", total, 30.0, "<= 30 s",
                on_gpu, f"{sum(PAPER_A1.values()):.1f} s")
 
+    # a speed check: the confidence gate is off, so that the CPU half's tiny scene (too few inliers to pass it)
+    # still times every stage and scores its poses
     results = localize(work / "map", scene_dir / "queries_with_intrinsics.txt", scene_dir / "images",
-                       work / "results.txt", device=device_name)
+                       work / "results.txt", config=LocalizerConfig(confidence_gate=False), device=device_name)
     timed = results[1:] if len(results) > 1 else results  # the first query loads the extractor
     for stage in ("extract", "match", "pnp", "refine"):
         row("localize", f"{stage} per query (median)",

@@ -38,9 +38,12 @@ import torch.nn.functional as F
 
 from .aggregation import WeightSets
 from .progress import progress
-from .refinement import CHUNK_POINTS, window_peaks
+from .refinement import window_peaks
 from .registration import softmax_weights
 from .views import View, project_to_view
+
+CHUNK_POINTS = 4096
+"""Points whose windows are gathered or scored at once: ``CHUNK_POINTS * (2 radius + 1)^2 * D`` floats."""
 
 GAUSS_NEWTON_STEPS = 5
 """Gauss-Newton iterations of each triangulation solve (they converge in 2 to 3 from the rays' solution)."""

@@ -18,5 +18,5 @@ def test_size_of_written_images(tmp_path, suffix):
 def test_missing_or_broken_files_are_a_clear_error(tmp_path):
     (tmp_path / "broken.png").write_bytes(b"not an image")
     for path in (tmp_path / "absent.png", tmp_path / "broken.png"):
-        with pytest.raises(InputFileError, match="cannot read the image"):
+        with pytest.raises(InputFileError, match=r"cannot (read|decode) the image"):
             image_size(path)

@@ -390,9 +390,8 @@ def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_pat
 
 
 def test_demo_checks_the_device_and_its_folder_first_and_leaves_nothing_on_failure(demo_run, demo_scene, tmp_path):
-    from gsff_plugin.demo import run_demo
-
     from gsff_plugin.errors import GSFFError
+    from gsff_plugin.pipelines.demo import run_demo
 
     if not torch.cuda.is_available():
         with pytest.raises(GSFFError, match="--device cuda"):
@@ -409,9 +408,8 @@ def test_demo_checks_the_device_and_its_folder_first_and_leaves_nothing_on_failu
 
 
 def test_demo_failure_in_a_new_folder_removes_it(demo_scene, tmp_path, monkeypatch):
-    from gsff_plugin.demo import run_demo
-
     import gsff_plugin.pipelines.build as build
+    from gsff_plugin.pipelines.demo import run_demo
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt

@@ -208,7 +208,7 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
 
     from gsff_plugin.adapters import read_results
 
-    from gsff_plugin.pipelines.localize import localize
+    from gsff_plugin.pipelines.localize import LocalizerConfig, localize
 
     map_dir, _ = tiny_reference_dir
     lines = (tiny_scene_dir / "queries_with_intrinsics.txt").read_text().splitlines()
@@ -220,8 +220,9 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
     for label, workers in (("single", None), ("ray", 2)):
         out = tmp_path / label / "results.txt"
         out.parent.mkdir()
+        # the gate is off: the tiny 160x120 scene's queries have too few inliers to pass it (26 and 60 < 70)
         results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out, device="cpu",
-                           workers=workers)
+                           workers=workers, config=LocalizerConfig(confidence_gate=False))
         assert [r.name for r in results] == names
         stats = [json.loads(line) for line in (out.parent / "results_stats.jsonl").read_text().splitlines()]
         assert [s["name"] for s in stats] == names
