@@ -125,7 +125,7 @@ def write_query_list(path: str | Path, queries: list[tuple[str, pycolmap.Camera]
 def result_line(name: str, cam_from_world: np.ndarray) -> str:
     """One results line ``name qw qx qy qz tx ty tz`` (full float precision) of a 4x4 world-to-camera pose."""
     pose = np.asarray(cam_from_world, dtype=np.float64)
-    quat = matrix_to_quaternion(torch.from_numpy(pose[None, :3, :3]))[0].numpy()
+    quat = matrix_to_quaternion(torch.tensor(pose[None, :3, :3]))[0].numpy()  # a copy: poses may be read-only
     return " ".join([name] + [repr(float(v)) for v in (*quat, *pose[:3, 3])])
 
 
