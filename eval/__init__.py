@@ -6,7 +6,6 @@
 - ``metrics``: per-query errors (``compute_errors``), medians and recall (``summarize``), scene averages.
 - ``report``: JSON, per-query CSV and markdown tables in the paper's format.
 - ``plots``: trajectory from above coloured by error, cumulative error curves (PNG).
-- ``output_checks``: outputs refused before any work when they would replace an input or cannot be written.
 
 The paper's two benchmarks end to end are pipelines: ``gsff_plugin.pipelines.cambridge`` and
 ``gsff_plugin.pipelines.sevenscenes``.

@@ -120,7 +120,7 @@ def _plot_paths(plot: Path, labels: list[str]) -> dict[str, Path]:
 
 def _check_outputs(args, labels: list[str]) -> None:
     """Every output differs from every input and can be written, before anything is read."""
-    from ..eval.output_checks import check_outputs
+    from ..adapters.outputs import check_outputs
 
     outputs = [(f"--{option}", getattr(args, option)) for option in ("json", "csv") if getattr(args, option)]
     if args.plot:

@@ -29,9 +29,9 @@ from gsff_plugin.adapters.atomic import atomic_folder, atomic_write_text
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.images import image_size
 from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.outputs import check_outputs
 from gsff_plugin.errors import InputFileError, InvalidConfigError, NameMismatchError, UnsupportedCameraError
 from gsff_plugin.eval import metrics, report
-from gsff_plugin.eval.output_checks import check_outputs
 from gsff_plugin.executors import LocalExecutor
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import localize

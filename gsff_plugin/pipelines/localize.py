@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -30,6 +29,7 @@ from ..adapters.hloc_io import invalid_intrinsics, read_query_list, result_line
 from ..adapters.images import read_image
 from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
+from ..adapters.outputs import same_file
 from ..adapters.pose import estimate_pose
 from ..config import check_integers
 from ..devices import resolve_device
@@ -451,17 +451,11 @@ def _refuse_overwriting_inputs(outputs: list[Path], queries: Path, map_dir: Path
         if output.is_dir():
             raise InputFileError(f"--out {output}: is a folder (results {outputs[0].name}); give a file path")
         for path, what in inputs:
-            if _same_file(output, path):
+            if same_file(output, path):
                 raise OutputExistsError(
                     f"--out {outputs[0]}: would write {output}, which is {what} ({path}); localize never "
                     "overwrites an input: choose another --out"
                 )
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    if a.exists() and b.exists():
-        return os.path.samefile(a, b)
-    return a.resolve() == b.resolve()
 
 
 def _require_some_images(images_dir: Path, names: list[str]) -> None:
