@@ -41,6 +41,16 @@ def check_integers(config: Any, low: dict[str, int | None]) -> None:
             raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be an integer >= {minimum}")
 
 
+def check_number(config: Any, name: str, low: float, high: float, what: str, above_low: bool = False) -> None:
+    """Raise InvalidConfigError unless the field ``name`` of ``config`` is a finite number (not a bool) in
+    [low, high], or in (low, high] with ``above_low``; ``what`` says the range in the message. The one number
+    check of every settings dataclass, beside ``check_integers``."""
+    value = getattr(config, name)
+    if (isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value)
+            or not low <= value <= high or (above_low and value == low)):
+        raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be {what}")
+
+
 @dataclass(frozen=True)
 class BuildConfig:
     """Settings of one map build. Each field's ``metadata["help"]`` says what it sets (and is the help of its
@@ -110,9 +120,7 @@ class BuildConfig:
         if not isinstance(self.refine_points, bool):
             raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True or False")
         for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
-                raise InvalidConfigError(f"{name} = {value!r} must be a positive number")
+            check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
         if self.sample_at not in ("auto", *SAMPLE_AT):
             raise InvalidConfigError(
                 f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"

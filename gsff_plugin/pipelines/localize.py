@@ -31,7 +31,7 @@ from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
 from ..adapters.outputs import same_file
 from ..adapters.pose import estimate_pose
-from ..config import check_integers
+from ..config import check_integers, check_number
 from ..devices import resolve_device
 from ..errors import (
     GSFFError,
@@ -59,12 +59,6 @@ REFINE_MIN_TRIALS = 100
 """RANSAC trials of a refinement round: its correspondences are mostly inliers, so few trials reach the confidence."""
 REFINE_MIN_INLIERS = 50
 """A refinement round whose pose has fewer inliers is dropped (the pose before it is kept)."""
-
-
-def _require_range(name: str, value, low: float, high: float, what: str) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value)
-                                                                               and low <= value <= high):
-        raise InvalidConfigError(f"{name} = {value!r} must be {what}")
 
 
 @dataclass(frozen=True)
@@ -115,13 +109,10 @@ class LocalizerConfig:
         if self.max_trials < self.min_trials:
             raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
         for name in ("match_threshold", "refine_min_score"):
-            _require_range(name, getattr(self, name), -1.0, 1.0, "a cosine in [-1, 1]")
+            check_number(self, name, -1.0, 1.0, "a cosine in [-1, 1]")
         for name in ("ransac_max_error", "refine_max_error", "max_refine_rotation_deg", "max_refine_shift"):
-            value = getattr(self, name)
-            _require_range(name, value, 0.0, math.inf, "a finite number > 0")
-            if value == 0:
-                raise InvalidConfigError(f"{name} = {value!r} must be > 0")
-        _require_range("min_inlier_ratio", self.min_inlier_ratio, 0.0, 1.0, "a share in [0, 1]")
+            check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
+        check_number(self, "min_inlier_ratio", 0.0, 1.0, "a share in [0, 1]")
         if not 0 < self.confidence < 1:
             raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
 
