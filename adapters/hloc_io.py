@@ -30,8 +30,9 @@ def num_camera_params(model: str) -> int:
     return len(pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1).params)
 
 
-def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(1-based line number, whitespace-split fields) of the non-blank, non-comment lines.
+def data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(1-based line number, whitespace-split fields) of the non-blank, non-``#`` lines of a text file (query
+    lists, results; also ``eval.readers.read_query_names``).
 
     UTF-8, with or without a byte-order mark; a binary or otherwise undecodable file is an InputFileError.
     """
@@ -68,7 +69,7 @@ def read_query_list(path: str | Path) -> list[tuple[str, pycolmap.Camera]]:
     listed twice and a camera with a focal length <= 0 are InputFileErrors."""
     path = Path(path)
     queries, lines_of = [], {}
-    lines = _data_lines(path)
+    lines = data_lines(path)
     if not lines:
         raise InputFileError(
             f"{path}: no query in the file (empty, or only comments); expected lines 'name MODEL width height "
@@ -151,7 +152,7 @@ def read_results(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
     names, rows, seen = [], [], set()
     extra_lines, extra_columns = 0, 0
-    for number, fields in _data_lines(path):
+    for number, fields in data_lines(path):
         where = f"{path}:{number}"
         if len(fields) < 8:
             raise InputFileError(f"{where}: expected 8 fields 'name qw qx qy qz tx ty tz', got {len(fields)}")

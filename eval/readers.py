@@ -165,18 +165,14 @@ def read_query_names(path: str | Path) -> list[str]:
         )
     names: list[str] = []
     first_line: dict[str, int] = {}
-    with _open_text(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            fields = line.split()
-            if not fields or fields[0].startswith("#"):
-                continue
-            if fields[0] in first_line:
-                raise InputFileError(
-                    f"{path}:{number}: query {fields[0]!r} is already listed on line {first_line[fields[0]]}; "
-                    "keep one line per query"
-                )
-            first_line[fields[0]] = number
-            names.append(fields[0])
+    for number, fields in hloc_io.data_lines(path):
+        if fields[0] in first_line:
+            raise InputFileError(
+                f"{path}:{number}: query {fields[0]!r} is already listed on line {first_line[fields[0]]}; "
+                "keep one line per query"
+            )
+        first_line[fields[0]] = number
+        names.append(fields[0])
     if not names:
         raise InputFileError(f"{path}: the query list names no image; empty or the wrong file?")
     return names
