@@ -48,7 +48,7 @@ def check_number(config: Any, name: str, low: float, high: float, what: str, abo
     value = getattr(config, name)
     if (isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value)
             or not low <= value <= high or (above_low and value == low)):
-        raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be {what}")
+        raise InvalidConfigError(f"{name} = {value!r} must be {what}")
 
 
 @dataclass(frozen=True)
