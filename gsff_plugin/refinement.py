@@ -7,6 +7,10 @@ best pixel is not on the window's border (a maximum the window cuts off is no lo
 is then that pixel centre moved by a parabola fit through the scores of its neighbours, along x and along y
 (at most half a pixel each way). The kept pairs go to PnP again (``localize.localize_image``).
 
+A round looks for at most ``max_points`` of the points in view (``spread_points``: the image's ``CELL``-pixel
+cells take turns), so that a map of a million points costs what one of ``MAX_POINTS`` does and keeps its
+coverage of the image.
+
 Pixel convention: COLMAP's (the centre of pixel (x, y) at (x + 0.5, y + 0.5)); the dense map is ``(H, W, D)``
 (channels last) at the query image's resolution, ``dense[y, x]`` being the descriptor at that pixel centre.
 Poses are world-to-camera 4x4 arrays.
@@ -32,6 +36,12 @@ POINTS_PER_ROW_BLOCK = 8
 BLOCKS_PER_STEP = 512
 """Row blocks scored at once: ``BLOCKS_PER_STEP * (TILE + 2 radius)^2 * D`` floats of pixels (6.6 MB for
 radius 2, D 128, TILE 1) and as many ``POINTS_PER_ROW_BLOCK``-row score blocks (0.4 MB)."""
+
+
+MAX_POINTS = 16384
+"""Default most map points one refinement round looks for (20k points take about 0.3 s on 2 CPU cores)."""
+CELL = 16
+"""Side (px) of the image cells that take turns in ``spread_points``."""
 
 
 class QueryCamera(Protocol):
@@ -95,6 +105,26 @@ def window_peaks(scores: torch.Tensor, min_score: float) -> tuple[torch.Tensor, 
     return keep, offsets, best_score
 
 
+def spread_points(pixels: np.ndarray, max_points: int, cell: int = CELL) -> np.ndarray:
+    """Indices (sorted) of at most ``max_points`` of the points at integer pixels ``pixels (P, 2)`` (x, y >= 0):
+    all of them if they are that few, else the ``cell`` x ``cell`` px cells take turns, each giving its next
+    point (in index order) per turn, until ``max_points`` are taken (the last turn goes by cell index)."""
+    if len(pixels) <= max_points:
+        return np.arange(len(pixels))
+    columns = int(pixels[:, 0].max()) // cell + 1
+    cells = (pixels[:, 1] // cell) * columns + pixels[:, 0] // cell
+    num_cells = int(cells.max()) + 1
+    # numpy's stable sort of 16-bit integers is a radix sort: 10x faster than that of int64 at 1M points
+    by_cell = np.argsort(cells.astype(np.int16) if num_cells <= np.iinfo(np.int16).max else cells, kind="stable")
+    sorted_cells = cells[by_cell]
+    run_start = np.ones(len(by_cell), dtype=bool)
+    run_start[1:] = sorted_cells[1:] != sorted_cells[:-1]
+    position = np.arange(len(by_cell))
+    rank = position - np.maximum.accumulate(np.where(run_start, position, 0))
+    turn = rank * num_cells + sorted_cells  # unique per point: (turn, cell) in taking order
+    return np.sort(by_cell[np.argpartition(turn, max_points - 1)[:max_points]])
+
+
 def refine_correspondences(
     dense: torch.Tensor,
     xyz: np.ndarray,
@@ -103,10 +133,12 @@ def refine_correspondences(
     cam_from_world: np.ndarray,
     radius: int = 2,
     min_score: float = 0.75,
+    max_points: int = MAX_POINTS,
 ) -> RefinedMatches:
     """Correspondences of the map points ``xyz (M, 3)`` with descriptors ``map_descriptors (M, D)`` (L2-normalised,
     on the dense map's device) found in ``dense (H, W, D)`` (L2-normalised) around their projections under
-    ``cam_from_world`` by ``camera`` (a pycolmap.Camera of the query image, H x W). See the module docstring."""
+    ``cam_from_world`` by ``camera`` (a pycolmap.Camera of the query image, H x W), looking for at most
+    ``max_points`` of them (``spread_points``). See the module docstring."""
     if radius < 1:
         raise ValueError(f"refinement radius must be >= 1 pixel, got {radius}")
     height, width, dim = dense.shape
@@ -123,6 +155,7 @@ def refine_correspondences(
         (corner[:, 0] >= radius) & (corner[:, 0] < width - radius)
         & (corner[:, 1] >= radius) & (corner[:, 1] < height - radius)
     )[0]
+    inside = inside[spread_points(corner[inside], max_points)]
     point_ids, corner = in_front[inside], corner[inside]
     corner_t = torch.from_numpy(corner).to(dense.device)
     ids_t = torch.from_numpy(point_ids).to(dense.device)

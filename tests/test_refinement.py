@@ -141,3 +141,61 @@ def test_tile_products_give_the_windows_of_a_per_point_oracle(monkeypatch, size,
     oracle = np.array([expected[index] for index in refined.map_idx])
     np.testing.assert_allclose(refined.points2d, oracle[:, :2], atol=1e-4)
     np.testing.assert_allclose(refined.scores, oracle[:, 2], atol=1e-5)
+
+
+def turns_oracle(pixels: np.ndarray, max_points: int, cell: int) -> list[int]:
+    """``spread_points`` by its definition: cells (row-major, ``cell`` px) take turns, one point each per turn."""
+    columns = int(pixels[:, 0].max()) // cell + 1
+    queues: dict[int, list[int]] = {}
+    for index, (x, y) in enumerate(pixels):
+        queues.setdefault(int(y // cell) * columns + int(x // cell), []).append(index)
+    taken: list[int] = []
+    turn = 0
+    while len(taken) < min(max_points, len(pixels)):
+        for key in sorted(queues):
+            if turn < len(queues[key]) and len(taken) < max_points:
+                taken.append(queues[key][turn])
+        turn += 1
+    return sorted(taken)
+
+
+@pytest.mark.parametrize(("max_points", "cell"), [(1, 16), (37, 16), (400, 8), (999, 16), (5000, 16)])
+def test_spread_points_lets_the_cells_take_turns(max_points, cell):
+    from gsff_plugin.refinement import spread_points
+
+    rng = np.random.default_rng(5)
+    # Uneven density: most points in one corner, a few everywhere else.
+    crowd = rng.uniform([0, 0], [20, 15], size=(800, 2))
+    spread = rng.uniform([0, 0], [WIDTH, HEIGHT], size=(200, 2))
+    pixels = np.floor(np.concatenate([crowd, spread])).astype(np.int64)
+    chosen = spread_points(pixels, max_points, cell)
+    assert chosen.tolist() == turns_oracle(pixels, max_points, cell)
+    assert len(chosen) == min(max_points, len(pixels))
+
+
+def test_a_capped_round_looks_for_the_spread_points_only():
+    """``max_points`` below the points in view: the result is the uncapped one restricted to the points the
+    cells' turns choose (``turns_oracle`` on their projections' pixels), with the same pixels and scores."""
+    from gsff_plugin.refinement import CELL
+
+    rng = np.random.default_rng(7)
+    noise = torch.from_numpy(rng.standard_normal((1, 16, HEIGHT + 2, WIDTH + 2))).float()
+    dense = torch.nn.functional.normalize(torch.nn.functional.avg_pool2d(noise, 3, stride=1)[0].permute(1, 2, 0),
+                                          dim=-1).contiguous()
+    count = 2000
+    pixels = rng.uniform([0, 0], [WIDTH, HEIGHT], size=(count, 2))
+    near = np.clip(np.floor(pixels), 0, [WIDTH - 1, HEIGHT - 1]).astype(int)
+    descriptors = torch.nn.functional.normalize(dense[near[:, 1], near[:, 0]], dim=1)
+    depth = rng.uniform(2.0, 5.0, count)
+    xyz = np.column_stack([(pixels - [WIDTH / 2, HEIGHT / 2]) / FOCAL * depth[:, None], depth])
+    full = refine_correspondences(dense, xyz, descriptors, camera(), np.eye(4), radius=2, min_score=0.75)
+    capped = refine_correspondences(dense, xyz, descriptors, camera(), np.eye(4), radius=2, min_score=0.75,
+                                    max_points=300)
+    corner = np.floor(project_points(xyz, camera(), np.eye(4))[0]).astype(np.int64)
+    in_window = np.nonzero(((corner >= 2) & (corner < [WIDTH - 2, HEIGHT - 2])).all(axis=1))[0]
+    looked_for = set(in_window[turns_oracle(corner[in_window], 300, CELL)].tolist())
+    assert 0 < len(capped) <= 300 < len(full)
+    expected = [i for i, index in enumerate(full.map_idx) if index in looked_for]
+    assert capped.map_idx.tolist() == full.map_idx[expected].tolist()
+    np.testing.assert_allclose(capped.points2d, full.points2d[expected], atol=1e-9)
+    np.testing.assert_allclose(capped.scores, full.scores[expected], atol=1e-7)

@@ -45,7 +45,7 @@ from ..features import PRECISIONS, get_extractor
 from ..gsff_map import GSFFMap
 from ..matching import many_to_one_count, match_descriptors
 from ..progress import progress
-from ..refinement import refine_correspondences
+from ..refinement import MAX_POINTS, refine_correspondences
 from ..views import working_size
 from .mapreduce import make_executor
 
@@ -89,6 +89,8 @@ class LocalizerConfig:
     refine_min_score: float = field(default=0.75, metadata={"help": "least cosine of a refined point"})
     refine_max_error: float = field(default=2.0, metadata={
         "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
+    refine_max_points: int = field(default=MAX_POINTS, metadata={
+        "help": "most map points in view a refinement round looks for, spread over the image"})
     precision: str = field(default="float32", metadata={
         "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
                 "faster, docs/THROUGHPUT.md)", "choices": PRECISIONS})
@@ -105,7 +107,8 @@ class LocalizerConfig:
 
     def __post_init__(self) -> None:
         check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
-                              "refine_radius": 1, "seed": None, "min_inliers": 0, "min_refined_inliers": 0})
+                              "refine_radius": 1, "refine_max_points": 1, "seed": None, "min_inliers": 0,
+                              "min_refined_inliers": 0})
         if self.max_trials < self.min_trials:
             raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
         for name in ("match_threshold", "refine_min_score"):
@@ -299,7 +302,7 @@ def _refine(result: LocalizationResult, gsff_map: GSFFMap, dense: torch.Tensor, 
     for _ in range(config.refine_iterations):
         refined = refine_correspondences(
             dense, gsff_map.xyz, map_descriptors, camera, result.cam_from_world,
-            radius=config.refine_radius, min_score=config.refine_min_score,
+            radius=config.refine_radius, min_score=config.refine_min_score, max_points=config.refine_max_points,
         )
         if len(refined) < REFINE_MIN_INLIERS:
             return
