@@ -4,12 +4,14 @@ default path never imports Ray).
 
 An executor runs ``fn(shared, item)`` for every item (a chunk of view ids) and reduces the partial results with
 ``merge(list_of_partials)`` in a fixed tree (groups of ``FAN_IN`` consecutive partials, level by level), so the
-result depends on the chunks only, never on which worker finished first.
+result depends on the chunks only, never on which worker finished first; or hands the results out one at a
+time, in the items' order (``imap``: what the caller writes somewhere as they come, such as point refinement's
+windows).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, TypeVar
 
 from .progress import progress
@@ -30,6 +32,11 @@ class Executor(Protocol):
 
     def map(self, fn: Callable[[Any, Any], T], items: Sequence, shared: Any) -> list[T]:
         """``[fn(shared, item) for item in items]``, in the items' order."""
+        ...
+
+    def imap(self, fn: Callable[[Any, Any], T], items: Sequence, shared: Any) -> Iterator[T]:
+        """``map``'s results one at a time, in the items' order, each dropped by the executor once handed out
+        (the caller holds one result at a time, not all)."""
         ...
 
 
@@ -60,7 +67,11 @@ class LocalExecutor:
     slots = 1
 
     def map(self, fn, items, shared):
-        return [fn(shared, item) for item in progress(items, desc="tasks", total=len(items), unit="task")]
+        return list(self.imap(fn, items, shared))
+
+    def imap(self, fn, items, shared):
+        for item in progress(items, desc="tasks", total=len(items), unit="task"):
+            yield fn(shared, item)
 
     def map_reduce(self, fn, merge, items, shared):
         return tree_reduce(merge, self.map(fn, items, shared))

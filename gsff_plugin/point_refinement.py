@@ -20,7 +20,13 @@ registration's pass (no extra network pass), each further chunk costs one more p
 views its points use. A map has at most ``anchors * children`` points whatever the size of the 3DGS: for
 3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = 1.05M pairs = 13 GB of windows,
 so 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade memory for passes); the peak memory
-is the budget plus one view's dense map.
+is the budget plus one view's dense map and windows.
+
+Distributed (``--workers`` / ``--ray-address``, ``pipelines.mapreduce``): a task of registration also gathers the
+first chunk's windows of the pairs whose view is in its chunk of views (``WindowCache.gather``, ``join``) and
+returns them; the driver writes them into the cache (``WindowCache.write``) and refines there. A further chunk's
+pass runs as tasks over chunks of its views the same way. A task holds its chunk of views' windows, at most the
+budget; the driver the budget, as in one process, where ``collect`` gathers and writes one view at a time.
 
 Conventions: COLMAP pixels (centre of pixel (x, y) at (x + 0.5, y + 0.5)); world-to-camera poses; undistorted
 pinhole views (``views.View``); distances in the units of the map.
@@ -71,6 +77,20 @@ class Pairs:
     rows: torch.Tensor
     view_ids: torch.Tensor
 
+    def to(self, device) -> Pairs:
+        return Pairs(self.entries.to(device), self.rows.to(device), self.view_ids.to(device))
+
+
+@dataclass(frozen=True)
+class WindowPart:
+    """The windows of some valid pairs of one ``WindowCache`` (one view's, or a chunk of views' from a worker):
+    ``ids (Q,)`` int64 the pairs' positions in the cache, ``windows (Q, S*S, D)`` float16, ``corners (Q, 2)``
+    int64 (``WindowCache``'s fields for those pairs); picklable."""
+
+    ids: torch.Tensor
+    windows: torch.Tensor
+    corners: torch.Tensor
+
 
 def searched_pairs(weight_sets: WeightSets, num_views: int) -> Pairs:
     """Per point the ``num_views`` entries of its weight set with the largest weights, as pairs sorted by point."""
@@ -99,10 +119,12 @@ def chunk_bounds(pairs: Pairs, pair_bytes: int, memory_mb: int) -> list[tuple[in
 class WindowCache:
     """Float16 windows ``(P, S*S, D)`` of descriptors around the centres' projections, for one chunk of pairs.
 
-    ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``; the
-    windows are allocated on the first call, ``release`` frees them); ``corners (P, 2)`` int64 is the pixel
-    (x, y) holding each projection, ``valid (P,)`` whether the point is in front of the view and its whole
-    window inside the image (only valid pairs are filled); ``seconds`` the time spent in ``collect``.
+    ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``): it
+    ``gather``s them into a ``WindowPart`` and ``write``s that in (the windows are allocated on the first part,
+    ``release`` frees them); a worker of a distributed build gathers the parts of its chunk of views, ``join``s
+    them and the driver writes the result. ``corners (P, 2)`` int64 is the pixel (x, y) holding each projection,
+    ``valid (P,)`` whether the point is in front of the view and its whole window inside the image (only valid
+    pairs are filled); ``seconds`` the time spent in ``collect``.
     """
 
     def __init__(self, pairs: Pairs, means: torch.Tensor, views: Sequence[View], radius: int, dim: int) -> None:
@@ -128,16 +150,21 @@ class WindowCache:
 
     def collect(self, view_index: int, dense: torch.Tensor) -> None:
         clock = time.perf_counter()
-        self.filled = True
-        ids = self.by_view[view_index]
-        if not len(ids):
-            return
-        if self.windows is None:
-            side = 2 * self.radius + 1
-            self.windows = torch.zeros(len(self.pairs.rows), side * side, self.dim, dtype=torch.float16,
-                                       device=self.pairs.rows.device)
+        self.write(self.gather(view_index, dense))
+        self.seconds += time.perf_counter() - clock
+
+    def fill(self, dense_for_view: Callable[[int], torch.Tensor], desc: str) -> None:
+        """A pass over the needed views in this process: ``collect`` of ``dense_for_view(view index)``."""
+        for v in progress(self.needed_views(), desc=desc, unit="view"):
+            self.collect(v, dense_for_view(v))
+
+    def gather(self, view_index: int, dense: torch.Tensor) -> WindowPart:
+        """The windows of the valid pairs of view ``view_index`` in its dense map ``dense (D, H, W)``, on the
+        pairs' device (nothing is written)."""
+        device = self.pairs.rows.device
         dim, height, width = dense.shape
         r = self.radius
+        ids = self.by_view[view_index]
         pixels, depth = project_to_view(self.means[self.pairs.rows[ids]], self.views[view_index])
         corner = torch.floor(torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)).long()
         ok = (depth > 0) & (corner[:, 0] >= r) & (corner[:, 0] < width - r) & (corner[:, 1] >= r) & (
@@ -146,15 +173,37 @@ class WindowCache:
         ids, corner = ids[ok.to(ids.device)], corner[ok].to(ids.device)
         offsets = torch.arange(-r, r + 1, device=dense.device)
         window = (offsets[:, None] * width + offsets[None, :]).reshape(-1)
+        windows = torch.empty(len(ids), window.numel(), self.dim, dtype=torch.float16, device=device)
         flat = dense.reshape(dim, height * width)
         for start in range(0, len(ids), CHUNK_POINTS):
             stop = start + CHUNK_POINTS
             centre = (corner[start:stop, 1] * width + corner[start:stop, 0]).to(dense.device)
             gathered = flat[:, (centre[:, None] + window).reshape(-1)].T.reshape(-1, window.numel(), dim)
-            self.windows[ids[start:stop]] = gathered.to(self.windows.device, torch.float16)
-        self.corners[ids] = corner
+            windows[start:stop] = gathered.to(device, torch.float16)
+        return WindowPart(ids, windows, corner)
+
+    def join(self, parts: Sequence[WindowPart]) -> WindowPart:
+        """``parts`` (``gather``'s, of distinct views) as one part on the CPU: what a worker sends back."""
+        if not parts:
+            side = 2 * self.radius + 1
+            empty = torch.zeros(0, dtype=torch.int64)
+            parts = [WindowPart(empty, torch.zeros(0, side * side, self.dim, dtype=torch.float16), empty.view(0, 2))]
+        return WindowPart(torch.cat([p.ids.cpu() for p in parts]), torch.cat([p.windows.cpu() for p in parts]),
+                          torch.cat([p.corners.cpu() for p in parts]))
+
+    def write(self, part: WindowPart) -> None:
+        """Write ``part`` (``gather``'s or ``join``'s) into the cache; its pairs become valid."""
+        self.filled = True
+        if not len(part.ids):
+            return
+        device = self.pairs.rows.device
+        if self.windows is None:
+            self.windows = torch.zeros(len(self.pairs.rows), *part.windows.shape[1:], dtype=torch.float16,
+                                       device=device)
+        ids = part.ids.to(device)
+        self.windows[ids] = part.windows.to(device)
+        self.corners[ids] = part.corners.to(device)
         self.valid[ids] = True
-        self.seconds += time.perf_counter() - clock
 
 
 def make_caches(
@@ -255,12 +304,13 @@ def refine_points(
     pixels: torch.Tensor,
     views: Sequence[View],
     caches: Sequence[WindowCache],
-    dense_for_view: Callable[[int], torch.Tensor],
+    fill: Callable[[WindowCache, str], None],
     settings: RefineSettings,
 ) -> RefinedPoints:
     """Refine the points ``means (M, 3)`` (module docstring) from their chunks' ``caches`` (``make_caches``); a
-    cache that is not filled yet (no ``collect`` called) is filled by a pass of ``dense_for_view(view index) ->
-    (D, H, W)`` over its views. ``extents (M,)``: each Gaussian's largest standard deviation;
+    cache that is not filled yet (nothing written) is filled by ``fill(cache, progress label)``, a pass over its
+    views (``WindowCache.fill`` in this process, ``pipelines.mapreduce.WindowFiller`` on an executor).
+    ``extents (M,)``: each Gaussian's largest standard deviation;
     ``descriptor_sums (M, D)``: registration's un-normalised sums; ``pixels (E, 2)``: the weight sets' tracks
     (argmax pixel centres)."""
     coefficients = softmax_weights(weight_sets)
@@ -269,8 +319,7 @@ def refine_points(
     record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
     for index, cache in enumerate(caches):
         if not cache.filled:
-            for v in progress(cache.needed_views(), desc=f"point refinement pass {index + 1}", unit="view"):
-                cache.collect(v, dense_for_view(v))
+            fill(cache, f"point refinement pass {index + 1}")
         if cache.windows is not None:
             _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums, pixels, moved, record)
         cache.release()

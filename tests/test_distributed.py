@@ -159,6 +159,34 @@ def test_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tin
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", workers=2), tiny_reference)
 
 
+REFINE = {"refine_points": True, "refine_min_views": 2}
+"""Point refinement on the tiny scene: its weight sets hold 1.3 views on average, so points need 2 (not 3) found
+views to move; 1482 of its 8023 points do."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("memory_mb, passes", [(2048, 1), (40, 4)])
+def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference,
+                                                                          tmp_path, memory_mb, passes):
+    """Windows gathered by the registration tasks (one pass) and by tasks of the further passes (40 MB: 4 window
+    caches of about 3300 pairs, 12.5 kB each): the same moved points, tracks and descriptors."""
+    single = build(tiny_scene_dir, tmp_path / "single", refine_memory_mb=memory_mb, **REFINE)
+    built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_memory_mb=memory_mb, **REFINE)
+    stats = single.stats["point_refinement"]
+    assert stats["passes_over_views"] == passes and stats["searched_pairs"] > 9000
+    for key in ("points_moved", "passes_over_views", "searched_pairs", "found_pairs"):
+        assert built.stats["point_refinement"][key] == stats[key], key
+    moved = np.any(single.xyz != tiny_reference.xyz, axis=1)  # the unrefined map's points are the centres
+    assert moved.sum() == stats["points_moved"] > 1000
+    np.testing.assert_array_equal(np.any(built.xyz != tiny_reference.xyz, axis=1), moved)
+    np.testing.assert_allclose(built.xyz, single.xyz, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(built.parent_ids, single.parent_ids)
+    for field in ("offsets", "view_ids", "weights"):
+        np.testing.assert_array_equal(getattr(built.observations, field), getattr(single.observations, field))
+    np.testing.assert_allclose(built.observations.pixels_xy, single.observations.pixels_xy, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(built.descriptors, single.descriptors, rtol=0, atol=1e-6)
+
+
 @pytest.mark.slow
 def test_build_on_ray_equals_the_demo_map(local_ray, demo_run, tmp_path):
     from gsff_plugin.adapters.map_io import read_map

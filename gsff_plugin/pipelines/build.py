@@ -36,7 +36,7 @@ from ..point_refinement import RefineSettings, make_caches, refine_points
 from ..registration import LoadImageFn, register_descriptors
 from ..sampling import Selection, select_map_gaussians
 from ..views import View
-from .mapreduce import Aggregator, make_executor, register_descriptors_on
+from .mapreduce import Aggregator, WindowFiller, make_executor, register_descriptors_on
 
 SMALL_MAP_SHARE = 0.05
 """A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why. Measured
@@ -64,8 +64,9 @@ def map_from_selection(
     ``executor``: run the registration on it (``mapreduce``: its workers make the extractor by name on
     ``worker_device`` and read the images from the views' paths), else in this process.
     ``refine``: run the point refinement (``point_refinement``) with these settings after registration, from the
-    dense maps registration computes; its seconds go to ``timings['point_refinement']`` (the window gathering
-    during registration included, and taken out of ``registration``), its statistics to
+    dense maps registration computes (with ``executor``: in its tasks, and the further passes too); its seconds
+    go to ``timings['point_refinement']`` (the window gathering during registration included, and taken out of
+    ``registration``; with ``executor`` that gathering stays in ``registration``), its statistics to
     ``stats['point_refinement']``, and the refined points and tracks into the map.
     """
     if sample_at == "auto":
@@ -75,9 +76,6 @@ def map_from_selection(
             f"refine_points needs an extractor with dense descriptors; {extractor.name} has none: "
             "use --features disk or --no-refine-points"
         )
-    if refine is not None and executor is not None:
-        raise InvalidConfigError("refine_points runs in one process: drop --workers / --ray-address, or pass "
-                                 "--no-refine-points")
     sets = selection.weight_sets
     means = selection.gaussians.means
     caches = make_caches(sets, means, views, refine, extractor.dim) if refine is not None else []
@@ -88,11 +86,16 @@ def map_from_selection(
             dense_fn=extractor.dense_descriptors if caches else None, on_dense=caches[0].collect if caches else None,
             normalized=not caches,
         )
+
+        def fill(cache, desc: str) -> None:  # a further window cache's pass over its views, in this process
+            cache.fill(lambda v: extractor.dense_descriptors(load_image(views[v])), desc)
+
     else:
         descriptors = register_descriptors_on(
             executor, sets, views, extractor.name, sample_at, means, device=worker_device,
-            precision=extractor.precision,
+            precision=extractor.precision, cache=caches[0] if caches else None,
         )
+        fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision)
     registration_seconds = time.perf_counter() - clock
     timings = {**selection.timings, "registration": registration_seconds}
     stats = {}
@@ -105,8 +108,7 @@ def map_from_selection(
         clock = time.perf_counter()
         refined = refine_points(
             sets, means, selection.gaussians.scales.amax(dim=1), descriptors,
-            torch.from_numpy(observations.pixels_xy).to(means.device), views, caches,
-            lambda v: extractor.dense_descriptors(load_image(views[v])), refine,
+            torch.from_numpy(observations.pixels_xy).to(means.device), views, caches, fill, refine,
         )
         timings["registration"] = registration_seconds - gathered
         timings["point_refinement"] = gathered + time.perf_counter() - clock

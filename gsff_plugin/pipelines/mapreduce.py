@@ -8,6 +8,11 @@ distributed build has the same weight sets, selection and tracks, and descriptor
 The jobs are picklable and self-contained: a worker gets the job once (the Gaussians or weight sets, on the
 CPU) and a chunk of view ids; it works on its own device (``device``, resolved on the worker), makes the
 extractor by name and reads the images from the views' paths (a path every worker can read).
+
+Point refinement (``point_refinement``): registration's tasks also return the windows of the first window
+cache's pairs in their chunk of views (gathered from the dense maps they compute anyway), which the driver writes
+into that cache; a further cache is filled by tasks over chunks of its views (``WindowFiller``). The driver
+refines, as in one process.
 """
 
 from __future__ import annotations
@@ -17,13 +22,15 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import logger
 from ..adapters import load_image
 from ..aggregation import WeightSets, aggregate_weights, merge_weight_sets
 from ..devices import resolve_device
 from ..errors import InvalidConfigError
-from ..executors import Executor, view_chunks
+from ..executors import FAN_IN, Executor, view_chunks
 from ..features import get_extractor
 from ..gaussians import Gaussians
+from ..point_refinement import Pairs, WindowCache, WindowPart
 from ..registration import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
 from ..views import View
 
@@ -61,7 +68,8 @@ class Aggregator:
 
 @dataclass(frozen=True)
 class RegistrationJob:
-    """Register the descriptors of ``weight_sets`` (on the CPU) with the extractor named ``extractor``."""
+    """Register the descriptors of ``weight_sets`` (on the CPU) with the extractor named ``extractor``; with
+    ``pairs`` also gather the windows of radius ``radius`` of those (point, view) pairs (``WindowCache``)."""
 
     weight_sets: WeightSets
     views: Sequence[View]
@@ -70,28 +78,93 @@ class RegistrationJob:
     means: torch.Tensor | None
     device: str
     precision: str = "float32"
+    pairs: Pairs | None = None
+    radius: int = 0
 
 
-def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorSums:
-    """The registration sums of the views ``view_ids``, on the CPU (images read with ``adapters.load_image``)."""
+def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorSums | tuple[DescriptorSums, WindowPart]:
+    """The registration sums of the views ``view_ids``, on the CPU (images read with ``adapters.load_image``); with
+    ``job.pairs`` also the windows of the pairs whose view is in ``view_ids`` (features sampled from the dense maps,
+    as ``registration.descriptor_sums`` does with a ``dense_fn``)."""
     device = resolve_device(job.device)
     extractor = get_extractor(job.extractor, device, job.precision)
+    cache = None if job.pairs is None else WindowCache(job.pairs, job.means, job.views, job.radius, extractor.dim)
+    parts = []
     sums = descriptor_sums(
         job.weight_sets.to(device), extractor.describe, lambda view: load_image(view).to(device), job.views,
         view_ids=view_ids, sample_at=job.sample_at, means=None if job.means is None else job.means.to(device),
+        dense_fn=None if cache is None else extractor.dense_descriptors,
+        on_dense=None if cache is None else lambda v, dense: parts.append(cache.gather(v, dense)),
     )
-    return DescriptorSums(rows=sums.rows.cpu(), sums=sums.sums.cpu())
+    sums = DescriptorSums(rows=sums.rows.cpu(), sums=sums.sums.cpu())
+    return sums if cache is None else (sums, cache.join(parts))
 
 
 def register_descriptors_on(executor: Executor, weight_sets: WeightSets, views: Sequence[View], extractor: str,
                             sample_at: str, means: torch.Tensor | None, device: str = "auto",
-                            precision: str = "float32") -> torch.Tensor:
+                            precision: str = "float32", cache: WindowCache | None = None) -> torch.Tensor:
     """``registration.register_descriptors`` run on ``executor``: (M, D) descriptors on the weight sets' device;
-    ``precision``: the extractor's arithmetic (``features.PRECISIONS``)."""
+    ``precision``: the extractor's arithmetic (``features.PRECISIONS``). With ``cache`` (the first window cache of
+    the point refinement; needs ``means``) the tasks' windows are written into it as they come and the result is
+    the un-normalised sums; their partials are merged on the driver, ``FAN_IN`` at a time."""
     job = RegistrationJob(weight_sets.to("cpu"), list(views), extractor, sample_at,
-                          None if means is None else means.cpu(), device, precision)
-    total = executor.map_reduce(register_chunk, merge_descriptor_sums, view_chunks(len(views), executor.slots), job)
-    return finish_descriptors(total, len(weight_sets)).to(weight_sets.device)
+                          None if means is None else means.cpu(), device, precision,
+                          None if cache is None else cache.pairs.to("cpu"), 0 if cache is None else cache.radius)
+    chunks = view_chunks(len(views), executor.slots)
+    if cache is None:
+        total = executor.map_reduce(register_chunk, merge_descriptor_sums, chunks, job)
+    else:
+        pending = []
+        for sums, part in executor.imap(register_chunk, chunks, job):
+            cache.write(part)
+            pending.append(sums)
+            if len(pending) == FAN_IN:
+                pending = [merge_descriptor_sums(pending)]
+        total = merge_descriptor_sums(pending)
+    return finish_descriptors(total, len(weight_sets), normalized=cache is None).to(weight_sets.device)
+
+
+@dataclass(frozen=True)
+class WindowJob:
+    """Gather the windows of radius ``radius`` of ``pairs`` of points ``means (M, 3)`` in ``views`` (all on the
+    CPU), with the extractor named ``extractor``'s dense maps."""
+
+    pairs: Pairs
+    means: torch.Tensor
+    views: Sequence[View]
+    radius: int
+    extractor: str
+    device: str
+    precision: str
+
+
+def window_chunk(job: WindowJob, view_ids: Sequence[int]) -> WindowPart:
+    """The windows of the job's pairs in the views ``view_ids`` (``WindowCache.gather``, ``join``), on the CPU."""
+    device = resolve_device(job.device)
+    extractor = get_extractor(job.extractor, device, job.precision)
+    cache = WindowCache(job.pairs, job.means, job.views, job.radius, extractor.dim)
+    return cache.join([cache.gather(v, extractor.dense_descriptors(load_image(job.views[v]).to(device)))
+                       for v in view_ids])
+
+
+@dataclass
+class WindowFiller:
+    """The point refinement's ``fill`` on ``executor``: a cache's pass over its views as tasks over chunks of
+    them (``window_chunk``), each task's windows written into the cache as they come."""
+
+    executor: Executor
+    extractor: str
+    device: str = "auto"
+    precision: str = "float32"
+
+    def __call__(self, cache: WindowCache, desc: str) -> None:
+        needed = cache.needed_views()
+        chunks = [[needed[i] for i in chunk] for chunk in view_chunks(len(needed), self.executor.slots)]
+        logger.info("%s: %d views in %d tasks", desc, len(needed), len(chunks))
+        job = WindowJob(cache.pairs.to("cpu"), cache.means.cpu(), list(cache.views), cache.radius, self.extractor,
+                        self.device, self.precision)
+        for part in self.executor.imap(window_chunk, chunks, job):
+            cache.write(part)
 
 
 def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:

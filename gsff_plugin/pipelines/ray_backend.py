@@ -10,7 +10,7 @@ next to the data, so only the final result comes to the driver. docs/DISTRIBUTED
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,8 +72,15 @@ class RayExecutor:
         return [task.remote(fn, shared_ref, item) for item in items]
 
     def map(self, fn: Callable, items: Sequence, shared: Any) -> list:
+        return list(self.imap(fn, items, shared))
+
+    def imap(self, fn: Callable, items: Sequence, shared: Any) -> Iterator:
+        """All tasks submitted at once; their results fetched in the items' order, each reference dropped once
+        fetched (so the object store frees it)."""
         refs = self._submit(fn, items, shared)
-        return [self.ray.get(ref) for ref in progress(refs, desc="tasks", total=len(refs), unit="task")]
+        for index in progress(range(len(refs)), desc="tasks", unit="task"):
+            ref, refs[index] = refs[index], None
+            yield self.ray.get(ref)
 
     def map_reduce(self, fn: Callable, merge: Callable, items: Sequence, shared: Any) -> Any:
         merge_task = self.ray.remote(_merge_group).options(num_cpus=1, max_retries=self.max_retries)
