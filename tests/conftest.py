@@ -1,7 +1,8 @@
 """Test session set-up and the expensive fixtures shared by several test modules.
 
 OpenMP threads wait passively (set before torch loads, as the ``gsff`` command does). The demo's synthetic scene and the
-demo run (scene -> SplitGS-Loc map -> localized queries) are made once per session.
+demo run (scene -> SplitGS-Loc map -> localized queries) are made once per session, as are the Ray tests' small
+scene and local Ray.
 """
 
 from __future__ import annotations
@@ -43,6 +44,27 @@ def demo_scene():
     from gsff_plugin.synthetic import make_scene
 
     return make_scene(DEMO_PRESET, seed=0)
+
+
+@pytest.fixture(scope="session")
+def small_scene():
+    """The tiny room, smaller still (6 training views and 2 queries at 160x120, 9000 Gaussians, seed 0): what the
+    Ray tests build; read-only."""
+    from gsff_plugin.synthetic import make_scene
+
+    return make_scene("tiny", seed=0, num_train=6, num_query=2, size=(160, 120), num_gaussians=9000)
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray for the whole session (2 CPUs, no dashboard). Ray's memory monitor is off: on a shared
+    machine it kills these small workers for memory that other processes use (the tests retry nothing else)."""
+    ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[distributed]'")
+    os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
+    if not ray.is_initialized():
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
 
 
 @pytest.fixture(scope="session")

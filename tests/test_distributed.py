@@ -80,14 +80,12 @@ def test_registration_sums_of_chunks_add_up_to_the_descriptors():
 
 
 @pytest.fixture(scope="module")
-def tiny_scene_dir(tmp_path_factory):
-    """The tiny room, smaller still (6 training views at 160x120, 9000 Gaussians): a few seconds per build."""
+def tiny_scene_dir(small_scene, tmp_path_factory):
+    """``small_scene`` written as a scene folder: a few seconds per build."""
     from gsff_plugin.adapters.synthetic_io import write_scene
 
-    from gsff_plugin.synthetic import make_scene
-
     scene_dir = tmp_path_factory.mktemp("tiny") / "scene"
-    write_scene(make_scene("tiny", seed=0, num_train=6, num_query=2, size=(160, 120), num_gaussians=9000), scene_dir)
+    write_scene(small_scene, scene_dir)
     return scene_dir
 
 
@@ -128,19 +126,7 @@ def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scen
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", executor=executor), tiny_reference)
 
 
-# ----- Ray (skipped without the distributed extra) -----
-
-
-@pytest.fixture(scope="session")
-def local_ray():
-    """One local Ray for the whole session (2 CPUs, no dashboard). Ray's memory monitor is off: on a shared
-    machine it kills these small workers for memory that other processes use (the tests retry nothing else)."""
-    ray = pytest.importorskip("ray", reason="ray is not installed: pip install -e '.[distributed]'")
-    os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")
-    if not ray.is_initialized():
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
+# ----- Ray (skipped without the distributed extra; conftest's local_ray) -----
 
 
 def test_ray_map_returns_the_results_in_the_items_order(local_ray):

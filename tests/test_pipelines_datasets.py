@@ -541,16 +541,19 @@ def synthetic_as_7scenes(scene, root: Path) -> None:
     write_text(root / "pgt" / "chess_test.txt", lines)
 
 
-def synthetic_as_cambridge(scene, root: Path) -> None:
-    scene_dir, gt_dir = root / "ShopFacade", root / cambridge.HLOC_GT_DIR / "ShopFacade"
-    scale = 1024 / 320  # hloc's models are at 1024 px
-    params = [SYNTHETIC_FOCAL * scale, 160 * scale, 120 * scale, 0.0]
+def synthetic_as_cambridge(scene, root: Path, name: str = "ShopFacade", train_views: list[int] | None = None) -> None:
+    """``scene`` as the Cambridge scene ``name``, with the training views ``train_views`` (default all)."""
+    scene_dir, gt_dir = root / name, root / cambridge.HLOC_GT_DIR / name
+    view = scene.train_views[0]
+    scale = 1024 / view.width  # hloc's models are at 1024 px
+    params = [view.K[0, 0] * scale, view.K[0, 2] * scale, view.K[1, 2] * scale, 0.0]
     train, full = pycolmap.Reconstruction(), pycolmap.Reconstruction()
     for rec in (train, full):
-        add_camera(rec, 1, "SIMPLE_RADIAL", 1024, 768, params)
+        add_camera(rec, 1, "SIMPLE_RADIAL", 1024, round(view.height * scale), params)
     queries = []
-    for sequence, views, images in (("seq1", scene.train_views, scene.train_images),
-                                    ("seq2", scene.query_views, scene.query_images)):
+    kept = range(len(scene.train_views)) if train_views is None else train_views
+    training = [scene.train_views[i] for i in kept], [scene.train_images[i] for i in kept]
+    for sequence, views, images in (("seq1", *training), ("seq2", scene.query_views, scene.query_images)):
         for index, (view, image) in enumerate(zip(views, images, strict=True)):
             name = f"{sequence}/frame{index + 1:05d}.png"
             write_rgb(scene_dir / name, image)
@@ -593,3 +596,47 @@ def test_end_to_end_with_the_real_builder_on_both_layouts(synthetic):
     # the same cameras written in two layouts: the same poses (SIMPLE_RADIAL k=0 at 1024 px vs the pGT focal)
     assert seven["median_t_cm"] == pytest.approx(camb["median_t_cm"], abs=0.01)
     assert seven["median_r_deg"] == pytest.approx(camb["median_r_deg"], abs=0.001)
+
+
+@pytest.mark.slow
+def test_cambridge_scenes_on_two_ray_workers_equal_the_single_process_run(local_ray, small_scene, tmp_path):
+    """``cambridge.run(workers=2)``: two scenes (the small room with 6 and with 5 training views) as Ray tasks give
+    the single-process run's files, maps, poses and records, each under its own scene."""
+    from gsff_plugin.adapters import read_results
+    from gsff_plugin.adapters.map_io import read_map
+    from gsff_plugin.adapters.ply import write_ply
+
+    from gsff_plugin.pipelines.localize import LocalizerConfig
+
+    for name, train_views in (("OldHospital", range(6)), ("ShopFacade", range(5))):
+        synthetic_as_cambridge(small_scene, tmp_path, name, list(train_views))
+        write_ply(tmp_path / "3dgs" / f"{name}.ply", small_scene.gaussians)
+    reports = {}
+    for label, workers in (("single", None), ("ray", 2)):
+        # the gate is off: the 160x120 queries have too few inliers to pass it
+        reports[label] = cambridge.run(tmp_path, tmp_path / "3dgs" / "{scene}.ply", tmp_path / label, device="cpu",
+                                       localizer_config=LocalizerConfig(confidence_gate=False), workers=workers)
+    single, ray = (tmp_path / label for label in ("single", "ray"))
+    files = [sorted(path.relative_to(out) for path in out.rglob("*")) for out in (single, ray)]
+    assert files[1] == files[0] and Path("ShopFacade/map/descriptors.h5") in files[0]
+    assert list(reports["ray"]["scenes"]) == list(reports["single"]["scenes"]) == ["OldHospital", "ShopFacade"]
+    timing = {"mapping_seconds", "timings", "paths"}
+    records = {label: {scene: {k: v for k, v in record.items() if k not in timing}
+                       for scene, record in report["scenes"].items()} for label, report in reports.items()}
+    assert records["ray"] == records["single"]
+    assert records["single"]["OldHospital"]["num_train"] == 6 and records["single"]["ShopFacade"]["num_train"] == 5
+    localized = 0
+    for scene in ("OldHospital", "ShopFacade"):
+        maps = [read_map(out / scene / "map") for out in (single, ray)]
+        np.testing.assert_array_equal(maps[1].xyz, maps[0].xyz)
+        np.testing.assert_allclose(maps[1].descriptors, maps[0].descriptors, rtol=0, atol=1e-3)  # stored float16
+        poses = [read_results(out / scene / "results.txt") for out in (single, ray)]
+        assert sorted(poses[1]) == sorted(poses[0])
+        for name, pose in poses[0].items():
+            np.testing.assert_allclose(poses[1][name], pose, rtol=0, atol=1e-6)
+        localized += len(poses[0])
+        stats = [[json.loads(line) for line in (out / scene / "results_stats.jsonl").read_text().splitlines()]
+                 for out in (single, ray)]
+        assert [(s["name"], s["success"], s.get("num_inliers")) for s in stats[1]] == [
+            (s["name"], s["success"], s.get("num_inliers")) for s in stats[0]]
+    assert localized >= 2

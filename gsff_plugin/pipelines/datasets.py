@@ -293,7 +293,8 @@ def run_scenes(
 ) -> dict:
     """Run every prepared scene (:func:`evaluate_scene`) and write ``benchmark.md``, ``benchmark.json`` and
     ``benchmark_errors.csv`` under ``outputs``; prints the tables. Every 3DGS path is checked before any build.
-    ``workers`` / ``ray_address``: the scenes run as Ray tasks, one per GPU or CPU (``executors.make_executor``).
+    ``workers`` / ``ray_address``: the scenes run as Ray tasks, one per GPU or CPU (``mapreduce.make_executor``),
+    each scene's build and localization in its task's process; the outputs are the single-process run's.
 
     Returns the JSON report: ``dataset``, ``method``, ``label``, ``build_overrides``, ``localizer``, ``scenes``
     (records by scene) and ``average`` (``metrics.average`` plus mean ``map_mb`` and ``mapping_seconds``).
