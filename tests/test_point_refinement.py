@@ -6,6 +6,8 @@ and nowhere else near it. Map points are plane points pushed off the plane towar
 refinement must bring them back onto it.
 """
 
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -16,7 +18,7 @@ from gsff_plugin.config import BuildConfig
 from gsff_plugin.features.base import Extractor, sample_dense
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.pipelines.build import map_from_selection
-from gsff_plugin.point_refinement import chunk_bounds, searched_pairs, triangulate
+from gsff_plugin.point_refinement import RefineSettings, chunk_bounds, make_caches, searched_pairs, triangulate
 from gsff_plugin.sampling import Selection
 from gsff_plugin.views import View, project_to_view
 
@@ -170,6 +172,26 @@ def test_a_small_memory_budget_gives_the_same_points_in_more_passes(scene):
     assert several.stats["point_refinement"]["points_moved"] == one.stats["point_refinement"]["points_moved"] > 20
     np.testing.assert_allclose(several.xyz, one.xyz, atol=1e-9)
     np.testing.assert_allclose(several.descriptors, one.descriptors, atol=1e-6)
+
+
+def test_windows_gathered_by_chunks_of_views_and_written_equal_the_collected_ones(scene):
+    """What a distributed build does (``pipelines.mapreduce``): workers ``gather`` and ``join`` the windows of their
+    chunk of views, the driver ``write``s the (pickled) parts; the cache equals one filled by ``collect``."""
+    views, _ = scene
+    grid = torch.stack(torch.meshgrid(torch.linspace(-1.3, 1.3, 7), torch.linspace(-1.0, 1.0, 5), indexing="ij"), -1)
+    surface = torch.cat([grid.reshape(-1, 2).double(), torch.full((35, 1), DEPTH, dtype=torch.float64)], 1)
+    selection = make_selection(views, surface, torch.full((35,), 0.1), [list(range(6))] * 35)
+    extractor = PlaneExtractor(views)
+    dense = [extractor.dense_descriptors(load(views)(view)) for view in views]
+    settings = RefineSettings(radius=4)  # the grid's outer points are near or past the images' borders: invalid
+    collected, written, worker = (make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+                                  for _ in range(3))
+    collected.fill(lambda v: dense[v], "test")
+    for chunk in ([0, 1], [2, 3, 4], [5]):
+        written.write(pickle.loads(pickle.dumps(worker.join([worker.gather(v, dense[v]) for v in chunk]))))
+    assert worker.windows is None and 0 < int(collected.valid.sum()) < len(collected.valid)
+    assert written.filled and torch.equal(written.valid, collected.valid)
+    assert torch.equal(written.corners, collected.corners) and torch.equal(written.windows, collected.windows)
 
 
 def test_triangulation_recovers_a_point_from_exact_projections():
