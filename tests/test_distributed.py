@@ -150,27 +150,41 @@ REFINE = {"refine_points": True, "refine_min_views": 2}
 views to move; 1482 of its 8023 points do."""
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("memory_mb, passes", [(2048, 1), (40, 4)])
-def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference,
-                                                                          tmp_path, memory_mb, passes):
-    """Windows gathered by the registration tasks (one pass) and by tasks of the further passes (40 MB: 4 window
-    caches of about 3300 pairs, 12.5 kB each): the same moved points, tracks and descriptors."""
-    single = build(tiny_scene_dir, tmp_path / "single", refine_memory_mb=memory_mb, **REFINE)
-    built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_memory_mb=memory_mb, **REFINE)
+@pytest.fixture(scope="module")
+def refined_references(tiny_scene_dir, tmp_path_factory):
+    """Single-process refined maps of the tiny scene by ``refine_memory_mb``: 2048 (one window cache, filled during
+    registration) and 40 (4 caches of about 3300 pairs, 12.5 kB each: 3 further passes over the views)."""
+    out = tmp_path_factory.mktemp("refined")
+    return {mb: build(tiny_scene_dir, out / str(mb), refine_memory_mb=mb, **REFINE) for mb in (2048, 40)}
+
+
+def assert_same_refined(built, single, unrefined) -> None:
+    """The same moved points (more than 1000) and refinement counts, xyz and tracks within 1e-9, descriptors 1e-6."""
     stats = single.stats["point_refinement"]
-    assert stats["passes_over_views"] == passes and stats["searched_pairs"] > 9000
     for key in ("points_moved", "passes_over_views", "searched_pairs", "found_pairs"):
         assert built.stats["point_refinement"][key] == stats[key], key
-    moved = np.any(single.xyz != tiny_reference.xyz, axis=1)  # the unrefined map's points are the centres
+    moved = np.any(single.xyz != unrefined.xyz, axis=1)  # the unrefined map's points are the centres
     assert moved.sum() == stats["points_moved"] > 1000
-    np.testing.assert_array_equal(np.any(built.xyz != tiny_reference.xyz, axis=1), moved)
+    np.testing.assert_array_equal(np.any(built.xyz != unrefined.xyz, axis=1), moved)
     np.testing.assert_allclose(built.xyz, single.xyz, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(built.parent_ids, single.parent_ids)
     for field in ("offsets", "view_ids", "weights"):
         np.testing.assert_array_equal(getattr(built.observations, field), getattr(single.observations, field))
     np.testing.assert_allclose(built.observations.pixels_xy, single.observations.pixels_xy, rtol=0, atol=1e-9)
     np.testing.assert_allclose(built.descriptors, single.descriptors, rtol=0, atol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("memory_mb, passes", [(2048, 1), (40, 4)])
+def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference,
+                                                                          refined_references, tmp_path, memory_mb,
+                                                                          passes):
+    """Windows gathered by the registration tasks (one pass) and by tasks of the further passes."""
+    single = refined_references[memory_mb]
+    assert single.stats["point_refinement"]["passes_over_views"] == passes
+    assert single.stats["point_refinement"]["searched_pairs"] > 9000
+    built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_memory_mb=memory_mb, **REFINE)
+    assert_same_refined(built, single, tiny_reference)
 
 
 @pytest.mark.slow
@@ -213,6 +227,24 @@ def test_a_killed_task_is_retried_and_the_build_is_unchanged(local_ray, tiny_sce
     built = build(tiny_scene_dir, tmp_path / "map", executor=Killing())
     assert marker.exists()  # a worker did die
     assert_same_map(built, tiny_reference)
+
+
+@pytest.mark.slow
+def test_a_killed_task_of_a_refined_build_is_retried(local_ray, tiny_scene_dir, tiny_reference, refined_references,
+                                                     tmp_path):
+    """The first registration task, which also gathers windows (``imap``: results written as they come), dies once."""
+    from gsff_plugin.pipelines.ray_backend import RayExecutor
+
+    marker = tmp_path / "killed"
+    wrap = kill_first_attempt(str(marker))
+
+    class Killing(RayExecutor):
+        def imap(self, fn, items, shared):
+            return super().imap(wrap(fn), items, shared)
+
+    built = build(tiny_scene_dir, tmp_path / "map", executor=Killing(), refine_memory_mb=40, **REFINE)
+    assert marker.exists()
+    assert_same_refined(built, refined_references[40], tiny_reference)
 
 
 @pytest.mark.slow
