@@ -5,7 +5,8 @@ localization on Ray actors. Imported only when ``--workers`` or ``--ray-address`
 Tasks get the job (Gaussians, weight sets, views) through the object store, put once per stage with
 ``ray.put``; a task asks for one GPU when the cluster has GPUs (else one CPU) and is retried ``max_retries``
 times if its worker dies. The partials are merged in ``executors.tree_reduce``'s fixed tree, by Ray tasks
-next to the data, so only the final result comes to the driver. docs/DISTRIBUTED.md has the set-up.
+next to the data, so only the final result comes to the driver; ``imap`` instead brings each task's result to
+the driver, in order, one at a time (point refinement's windows). docs/DISTRIBUTED.md has the set-up.
 """
 
 from __future__ import annotations
