@@ -99,7 +99,8 @@ def assert_interrupted(code: int, stderr: str, folder: Path, before: set[str]) -
 
 @pytest.mark.slow
 def test_ctrl_c_during_synth_prints_one_line_exits_130_and_leaves_nothing(tmp_path):
-    code, stderr = interrupt(["synth", "--out", "scene", "--preset", "tiny"], tmp_path)
+    # 400 training views: minutes of rendering, so the SIGINT lands in the work on a quiet machine too
+    code, stderr = interrupt(["synth", "--out", "scene", "--preset", "tiny", "--num-train", "400"], tmp_path)
     assert_interrupted(code, stderr, tmp_path, set())
 
 
