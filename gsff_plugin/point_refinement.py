@@ -174,12 +174,17 @@ class WindowCache:
         offsets = torch.arange(-r, r + 1, device=dense.device)
         window = (offsets[:, None] * width + offsets[None, :]).reshape(-1)
         windows = torch.empty(len(ids), window.numel(), self.dim, dtype=torch.float16, device=device)
-        flat = dense.reshape(dim, height * width)
+        if not len(ids):
+            return WindowPart(ids, windows, corner)
+        # one float16 channels-last copy of the map, then every window row is one contiguous descriptor
+        # (gathering the channels-first map's columns took 2.6 times as long at 7000 pairs of a 480x360 view)
+        flat = torch.empty(height * width, dim, dtype=torch.float16, device=dense.device)
+        flat.view(height, width, dim).copy_(dense.permute(1, 2, 0))
         for start in range(0, len(ids), CHUNK_POINTS):
             stop = start + CHUNK_POINTS
             centre = (corner[start:stop, 1] * width + corner[start:stop, 0]).to(dense.device)
-            gathered = flat[:, (centre[:, None] + window).reshape(-1)].T.reshape(-1, window.numel(), dim)
-            windows[start:stop] = gathered.to(device, torch.float16)
+            gathered = flat.index_select(0, (centre[:, None] + window).reshape(-1)).view(-1, window.numel(), dim)
+            windows[start:stop] = gathered.to(device)
         return WindowPart(ids, windows, corner)
 
     def join(self, parts: Sequence[WindowPart]) -> WindowPart:
