@@ -83,9 +83,10 @@ class BuildConfig:
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})
-    refine_points: bool = field(default=False, metadata={
+    refine_points: bool | None = field(default=None, metadata={
         "help": "move each map point to where its descriptor is found in its training views (feature-metric "
-                "triangulation, point_refinement; needs dense descriptors, DISK)"})
+                "triangulation, point_refinement; needs dense descriptors, DISK)", "bool": True,
+        "default_text": "on with extractors that have dense descriptors, such as DISK"})
     refine_views: int = field(default=8, metadata={
         "help": "point refinement: views searched per point, those of its largest composition weights"})
     refine_radius: int = field(default=3, metadata={
@@ -117,8 +118,8 @@ class BuildConfig:
         if not isinstance(self.allow_misaligned, bool):
             raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
         check_integers(self, {"refine_views": 1, "refine_radius": 1, "refine_min_views": 2, "refine_memory_mb": 1})
-        if not isinstance(self.refine_points, bool):
-            raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True or False")
+        if self.refine_points is not None and not isinstance(self.refine_points, bool):
+            raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True, False or None (auto)")
         for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
             check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
         if self.sample_at not in ("auto", *SAMPLE_AT):
@@ -151,6 +152,11 @@ class BuildConfig:
         if unknown:
             raise InvalidConfigError(f"unknown build setting(s) {unknown}; known settings: {sorted(known)}")
         return BuildConfig(**values)
+
+    def refines_points(self, has_dense_descriptors: bool) -> bool:
+        """Whether the build runs the point refinement with an extractor that has (or has not) dense
+        descriptors: ``refine_points``, or where it is None (auto) whether it has them."""
+        return has_dense_descriptors if self.refine_points is None else self.refine_points
 
     def refine_settings(self) -> RefineSettings:
         """The point refinement's settings (the ``refine_*`` fields)."""

@@ -12,14 +12,17 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.aggregation import WeightSets
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features.base import Extractor, sample_dense
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.pipelines.build import map_from_selection
+from gsff_plugin.pipelines.build import build_map, map_from_selection
 from gsff_plugin.point_refinement import RefineSettings, chunk_bounds, make_caches, searched_pairs, triangulate
 from gsff_plugin.sampling import Selection
+from gsff_plugin.synthetic import make_scene
 from gsff_plugin.views import View, project_to_view
 
 WIDTH, HEIGHT, FOCAL = 128, 96, 100.0
@@ -269,3 +272,20 @@ def test_cli_flags_and_settings_reach_the_build(monkeypatch):
                 {"refine_radius": 0}):
         with pytest.raises(InvalidConfigError):
             BuildConfig(**bad)
+
+
+def test_the_default_refines_with_dense_extractors_only_and_build_json_says_what_ran(tmp_path):
+    """refine_points None (the default): on for an extractor with dense descriptors, off for one without;
+    explicit values win; the map's config records what ran, not None."""
+    assert BuildConfig().refine_points is None
+    assert BuildConfig().refines_points(True) and not BuildConfig().refines_points(False)
+    assert not BuildConfig(refine_points=False).refines_points(True)
+    assert BuildConfig(refine_points=True).refines_points(False)  # map_from_selection then refuses the extractor
+    scene = write_scene(make_scene("tiny", seed=0, num_train=4, num_query=1), tmp_path / "scene")
+    for extractor, expected in (("disk", True), ("aliked-t16", False)):
+        out = tmp_path / extractor
+        build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, device="cpu", preset="plug",
+                  anchors=512, extractor=extractor, max_size=160)
+        recorded = read_map(out).config
+        assert recorded["refine_points"] is expected, recorded
+        assert ("point_refinement" in read_map(out).stats) is expected

@@ -1,9 +1,9 @@
 """Command-line flags generated from the settings dataclasses (``BuildConfig``, ``LocalizerConfig``).
 
-Each field gives one flag ``--field-name`` (or its metadata's ``flag``; a bool also ``--no-field-name``) whose
-default is None, meaning the preset's value; the type comes from the field's default, the help from the
-metadata's ``help`` plus the field's default, the choices from the metadata's ``choices`` (a callable is a
-registry, asked when the parser is made).
+Each field gives one flag ``--field-name`` (or its metadata's ``flag``; a bool, or a field whose metadata has
+``bool``, also ``--no-field-name``) whose default is None, meaning the preset's value; the type comes from the
+field's default, the help from the metadata's ``help`` plus the field's default (or its ``default_text``), the
+choices from the metadata's ``choices`` (a callable is a registry, asked when the parser is made).
 A subcommand adds its generated flags in ``add_settings(parser)``, which ``gsff`` runs only for the subcommand
 being run (the registries import torch; ``gsff --help`` stays fast).
 """
@@ -23,9 +23,10 @@ def add_config_arguments(parser: argparse.ArgumentParser, config_class: type, sk
             continue
         meta = field.metadata
         choices = meta.get("choices")
-        text = f"{meta.get('help', field.name)} (default {field.default})".replace("%", "%%")
+        text = f"{meta.get('help', field.name)} (default {meta.get('default_text', field.default)})"
+        text = text.replace("%", "%%")
         flag = meta.get("flag", "--" + field.name.replace("_", "-"))
-        if isinstance(field.default, bool):
+        if isinstance(field.default, bool) or meta.get("bool"):
             group.add_argument(flag, dest=field.name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
             group.add_argument(flag, dest=field.name, type=type(field.default), default=None, help=text,

@@ -2,8 +2,9 @@
 
 Stages (timed into ``build.json``, the paper's Table A1): input checks, pre-filter, split, aggregation,
 sampling (``sampling.select_map_gaussians``), registration (``registration.register_descriptors``), point
-refinement (``point_refinement``, when ``BuildConfig.refine_points``), export
-(``adapters.map_io.write_map``, atomic: an interrupted build leaves no map folder behind).
+refinement (``point_refinement``; by default with extractors that have dense descriptors,
+``BuildConfig.refines_points``), export (``adapters.map_io.write_map``, atomic: an interrupted build leaves no
+map folder behind).
 """
 
 from __future__ import annotations
@@ -194,11 +195,12 @@ def build_map(
         selection = select(gaussians, views, config, aggregate=Aggregator(executor, worker_device))
     else:
         selection = select(gaussians, views, config)
-    recorded = {**config.to_dict(), "device": device, **({"method": selector} if selector else {})}
+    refine = config.refine_settings() if config.refines_points(extractor.has_dense_descriptors) else None
+    recorded = {**config.to_dict(), "refine_points": refine is not None, "device": device,
+                **({"method": selector} if selector else {})}
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded, config.max_size,
-        sample_at=config.sample_at, executor=executor, worker_device=worker_device,
-        refine=config.refine_settings() if config.refine_points else None,
+        sample_at=config.sample_at, executor=executor, worker_device=worker_device, refine=refine,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start
