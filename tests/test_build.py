@@ -26,6 +26,8 @@ def test_demo_localizes_every_query_within_5cm_5deg(demo_run):
 
 
 def test_exported_model_tracks_are_argmax_pixels_inside_the_gaussians_footprint(demo_run):
+    """The paper's tracks: a point the point refinement did not move is its Gaussian's centre, and its tracks are
+    the argmax pixel centres, inside the Gaussian's footprint (moved points: ``test_point_refinement``)."""
     from gsff_plugin.adapters import load_gaussians
     from gsff_plugin.adapters.map_io import read_map
 
@@ -42,13 +44,16 @@ def test_exported_model_tracks_are_argmax_pixels_inside_the_gaussians_footprint(
     children, _ = split_gaussians(load_gaussians(out_dir / "scene" / "gaussians.ply"), beta=1.4)
     candidates = 3 * torch.as_tensor(gsff_map.parent_ids)[:, None] + torch.arange(3)
     gaps = (children.means[candidates].double() - torch.as_tensor(gsff_map.xyz)[:, None]).norm(dim=2)
-    assert float(gaps.min(dim=1).values.max()) < 1e-6
+    at_centre = (gaps.min(dim=1).values < 1e-6).numpy()
+    assert int((~at_centre).sum()) == gsff_map.stats["point_refinement"]["points_moved"] < len(gsff_map) // 2
     map_gaussians = children[candidates.gather(1, gaps.argmin(dim=1, keepdim=True)).squeeze(1)]
 
     image_ids = {image.name: image_id for image_id, image in rec.images.items()}
     obs = gsff_map.observations
     checked = 0
     for row, point_id in enumerate(gsff_map.point_ids.tolist()):
+        if not at_centre[row]:
+            continue
         track = rec.points3D[point_id].track
         entries = range(obs.offsets[row], obs.offsets[row + 1])
         assert track.length() == len(entries) > 0
@@ -58,11 +63,11 @@ def test_exported_model_tracks_are_argmax_pixels_inside_the_gaussians_footprint(
             np.testing.assert_array_equal(xy, stored[element.image_id])
             assert np.all(xy % 1 == 0.5)  # pixel centres, COLMAP convention
             checked += 1
-    assert checked == len(obs.view_ids)
+    assert checked == int(obs.counts[at_centre].sum()) > 0
 
     # Each observation pixel lies inside the 3-sigma footprint of its Gaussian in that view.
     for view_id, view in enumerate(gsff_map.views):
-        entries = np.flatnonzero(obs.view_ids == view_id)
+        entries = np.flatnonzero((obs.view_ids == view_id) & at_centre[obs.point_rows])
         rows = torch.as_tensor(obs.point_rows[entries])
         projected = raster.project(map_gaussians[rows], view.K, view.cam_from_world, view.width, view.height)
         d = torch.as_tensor(obs.pixels_xy[entries]) - projected.means2d.double()
