@@ -17,7 +17,7 @@ from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.synthetic import make_scene
 
-CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96)
+CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96, refine_points=False)  # maps = their selections
 
 
 @pytest.fixture(scope="module")

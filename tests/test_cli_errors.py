@@ -80,7 +80,10 @@ def test_bugs_keep_their_traceback(monkeypatch, error):
 
 def interrupt(args: list[str], cwd: Path) -> tuple[int, str]:
     """Run ``gsff ARGS``, send SIGINT once its first log line is out (its work has begun); (exit code, stderr)."""
-    process = subprocess.Popen([GSFF, *args], cwd=cwd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    # SIGINT back to its default in the child: a test run started in the background (nohup, &) ignores SIGINT,
+    # its children inherit that, and Python then installs no KeyboardInterrupt handler
+    process = subprocess.Popen([GSFF, *args], cwd=cwd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first = process.stderr.readline()
     assert " gsff " in first, first  # a log line of gsff's, not a Python warning
     time.sleep(SIGINT_AFTER_S)
@@ -99,8 +102,7 @@ def assert_interrupted(code: int, stderr: str, folder: Path, before: set[str]) -
 
 @pytest.mark.slow
 def test_ctrl_c_during_synth_prints_one_line_exits_130_and_leaves_nothing(tmp_path):
-    # 400 training views: minutes of rendering, so the SIGINT lands in the work on a quiet machine too
-    code, stderr = interrupt(["synth", "--out", "scene", "--preset", "tiny", "--num-train", "400"], tmp_path)
+    code, stderr = interrupt(["synth", "--out", "scene", "--preset", "tiny"], tmp_path)
     assert_interrupted(code, stderr, tmp_path, set())
 
 

@@ -31,7 +31,8 @@ def test_every_setting_has_a_flag_with_its_default_in_the_help(command, cls, ski
         if field.name in skip:
             continue
         action = flags[field.name]
-        assert action.default is None and f"(default {field.default})" in action.help, field.name
+        default = field.metadata.get("default_text", field.default)
+        assert action.default is None and f"(default {default})" in action.help, field.name
 
 
 def test_choices_come_from_the_registries():

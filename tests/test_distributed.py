@@ -108,14 +108,18 @@ def tiny_reference(tiny_reference_dir):
     return tiny_reference_dir[1]
 
 
-def assert_same_map(built, reference, descriptor_atol: float = 1e-6) -> None:
-    """The same selected Gaussians, scores and tracks, descriptors within ``descriptor_atol``."""
+def assert_same_map(built, reference, descriptor_atol: float = 1e-6, point_atol: float = 0.0,
+                    pixel_atol: float = 0.0) -> None:
+    """The same selected Gaussians, scores and tracks, descriptors within ``descriptor_atol``; the points within
+    ``point_atol`` (map units) and the tracks within ``pixel_atol`` (px) where the point refinement moved them."""
     assert len(built) == len(reference) > 0
-    np.testing.assert_array_equal(built.xyz, reference.xyz)
+    np.testing.assert_allclose(built.xyz, reference.xyz, rtol=0, atol=point_atol)
     np.testing.assert_array_equal(built.parent_ids, reference.parent_ids)
     np.testing.assert_array_equal(built.scores, reference.scores)
-    for field in ("offsets", "view_ids", "pixels_xy", "weights"):
+    for field in ("offsets", "view_ids", "weights"):
         np.testing.assert_array_equal(getattr(built.observations, field), getattr(reference.observations, field))
+    np.testing.assert_allclose(built.observations.pixels_xy, reference.observations.pixels_xy, rtol=0,
+                               atol=pixel_atol)
     np.testing.assert_allclose(built.descriptors, reference.descriptors, rtol=0, atol=descriptor_atol)
 
 
@@ -194,8 +198,11 @@ def test_build_on_ray_equals_the_demo_map(local_ray, demo_run, tmp_path):
     out_dir, _ = demo_run
     built = build(out_dir / "scene", tmp_path / "map", workers=2)
     # The demo's map as written (descriptors stored in float16): the same points and tracks; descriptors to
-    # within float16 storage (the exact 1e-6 comparison is the tiny scene's).
-    assert_same_map(built, read_map(out_dir / "map"), descriptor_atol=2e-3)
+    # within float16 storage (the exact 1e-6 comparison is the tiny scene's). The refined points come from
+    # peaks scored with those descriptors: measured within 3.5e-7 units and 1e-4 px (tracks stored in float32)
+    # of the single-process ones.
+    assert built.stats["point_refinement"]["points_moved"] > 0
+    assert_same_map(built, read_map(out_dir / "map"), descriptor_atol=2e-3, point_atol=1e-5, pixel_atol=1e-3)
 
 
 def kill_first_attempt(marker):
