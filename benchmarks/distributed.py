@@ -2,9 +2,10 @@
 and on a local Ray with 1 and 2 workers; then the reduce's time as the number of views grows.
 
 Prints, per run (each in a process of its own): wall seconds, the peak resident memory of the driver and of each
-Ray worker process (MB), and whether the map equals the single-process one. Then, for 64..4096 views of
-synthetic hits (chunks of 32 views), the seconds of ``merge_weight_sets`` and ``merge_descriptor_sums`` over all
-chunks (what the driver, or the reduce tasks, do). Report ``uptime``'s load average with the numbers.
+Ray worker process (MB), and the largest difference of its points and tracks from the single-process map's.
+Then, for 64..4096 views of synthetic hits (chunks of 32 views), the seconds of ``merge_weight_sets`` and
+``merge_descriptor_sums`` over all chunks (what the driver, or the reduce tasks, do). Report ``uptime``'s load
+average with the numbers.
 
     python benchmarks/distributed.py                          # the outdoor preset (400k Gaussians, 100 views)
     python benchmarks/distributed.py --gaussians 1000000      # a 1M scene
@@ -60,8 +61,11 @@ def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
     same = "-"
     if workers and (work / "map_0").exists():
         reference = read_map(work / "map_0")  # float16 descriptors on disk: compare the points and tracks
-        same = str(np.array_equal(built.xyz, reference.xyz)
-                   and np.array_equal(built.observations.pixels_xy, reference.observations.pixels_xy))
+        if len(built) != len(reference):
+            same = f"{len(built)} points, single process {len(reference)}"
+        else:  # refined points and tracks follow registration's sums, added in another order on Ray
+            same = (f"{np.abs(built.xyz - reference.xyz).max():.1e} / "
+                    f"{np.abs(built.observations.pixels_xy - reference.observations.pixels_xy).max():.1e}")
     print(f"| {f'Ray, {workers} worker(s)' if workers else 'single process (no Ray)'} | {seconds:.1f} | "
           f"{peak_rss_mb():.0f} | {', '.join(f'{mb:.0f}' for mb in sorted(peaks.values(), reverse=True)) or '-'} | "
           f"{same} | {os.getloadavg()[0]:.1f} |", flush=True)
@@ -135,7 +139,8 @@ def main() -> None:
     num_views = len(load_views(scene_dir / "sparse", scene_dir / "images"))
     print(f"outdoor scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
           f"{os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs\n")
-    print("| run | wall s | driver peak MB | worker peak MB | points and tracks equal | load average |")
+    print("| run | wall s | driver peak MB | worker peak MB | largest point (units) / track (px) difference "
+          "from the single process | load average |")
     print("|---|---|---|---|---|---|", flush=True)
     for workers in [0, *args.workers]:
         subprocess.run([sys.executable, __file__, "--one", str(workers), "--work", str(work), "--method",
