@@ -100,5 +100,5 @@ def run_sevenscenes(args) -> int:
                     train_poses=args.train_poses, train_model=args.train_model, train_stride=args.train_stride,
                     method=args.method, device=args.device, overwrite=args.overwrite,
                     localizer_config=_localizer(args), workers=args.workers,
-                  ray_address=args.ray_address, **dict(args.overrides))
+                    ray_address=args.ray_address, **dict(args.overrides))
     return 0
