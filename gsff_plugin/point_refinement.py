@@ -322,11 +322,13 @@ def refine_points(
     xyz, sums, pixels = means.double().clone(), descriptor_sums.clone(), pixels.double().clone()
     moved = torch.zeros(len(means), dtype=torch.bool, device=means.device)
     record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
+    cameras = _view_tensors(views, xyz.device)
     for index, cache in enumerate(caches):
         if not cache.filled:
             fill(cache, f"point refinement pass {index + 1}")
         if cache.windows is not None:
-            _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums, pixels, moved, record)
+            _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, xyz, sums, pixels, moved,
+                          record)
         cache.release()
     displacement = (xyz - means.double()).norm(dim=1)[moved].cpu().numpy()
     before, after = (np.concatenate(record[k]) if record[k] else np.zeros(0) for k in ("before", "after"))
@@ -342,13 +344,16 @@ def refine_points(
 
 
 def _view_tensors(views: Sequence[View], device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every view's intrinsics ``(V, 3, 3)`` and world-to-camera pose ``(V, 4, 4)``, float64 on ``device``."""
     K = torch.as_tensor(np.stack([v.K for v in views]), dtype=torch.float64, device=device)
     pose = torch.as_tensor(np.stack([v.cam_from_world for v in views]), dtype=torch.float64, device=device)
     return K, pose
 
 
-def _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums, pixels, moved, record) -> None:
-    """Search, triangulate, bound, re-register and re-track the points of one filled cache (in place)."""
+def _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, xyz, sums, pixels, moved,
+                  record) -> None:
+    """Search, triangulate, bound, re-register and re-track the points of one filled cache (in place);
+    ``cameras``: ``_view_tensors`` of the views."""
     pairs, r = cache.pairs, settings.radius
     side = 2 * r + 1
     device = xyz.device
@@ -384,7 +389,7 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums
     pair_index = torch.zeros(shape, dtype=torch.long, device=device)
     observations[at], mask[at], view_ids[at] = peaks[use], True, pairs.view_ids[use]
     pair_index[at] = torch.nonzero(use)[:, 0]
-    all_K, all_pose = _view_tensors(cache.views, device)
+    all_K, all_pose = cameras
     K, pose = all_K[view_ids], all_pose[view_ids]
     centres = xyz[candidates]
     # 3. triangulate, drop the outlying observations, solve again from the first solution
@@ -409,13 +414,13 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, xyz, sums
     keep = inliers[accept]
     xyz[targets] = new_point
     moved[targets] = True
-    _reregister(cache, targets, new_point, coefficients, sums)
-    _retrack(weight_sets, cache.views, targets, new_point, pixels)
+    _reregister(cache, cameras, targets, new_point, coefficients, sums)
+    _retrack(weight_sets, cache.views, cameras, targets, new_point, pixels)
     chosen = pair_index[accept][keep]
     pixels[pairs.entries[chosen]] = observations[accept][keep]
 
 
-def _reregister(cache, targets, new_point, coefficients, sums) -> None:
+def _reregister(cache, cameras, targets, new_point, coefficients, sums) -> None:
     """Replace, in ``sums``, each searched view's contribution to the moved points ``targets`` by the window's
     descriptor at the refined projection (views whose window does not hold it keep theirs)."""
     pairs, r = cache.pairs, cache.radius
@@ -425,12 +430,12 @@ def _reregister(cache, targets, new_point, coefficients, sums) -> None:
     ids = torch.nonzero(cache.valid & (slot[pairs.rows] >= 0))[:, 0]
     if not len(ids):
         return
-    all_K, all_pose = _view_tensors(cache.views, sums.device)
+    all_K, all_pose = cameras
     K, pose = all_K[pairs.view_ids[ids]], all_pose[pairs.view_ids[ids]]
     means = cache.means[pairs.rows[ids]].double()
     base = (cache.corners[ids] - r).double()
-    old = _project(means, K, pose) - 0.5 - base
-    new = _project(new_point[slot[pairs.rows[ids]]], K, pose) - 0.5 - base
+    old = _project(means, K, pose)[0] - 0.5 - base
+    new = _project(new_point[slot[pairs.rows[ids]]], K, pose)[0] - 0.5 - base
     inside = ((new >= 0) & (new <= side - 1)).all(1)
     ids, old, new = ids[inside], old[inside], new[inside]
     weight = coefficients[pairs.entries[ids], None]
@@ -438,13 +443,15 @@ def _reregister(cache, targets, new_point, coefficients, sums) -> None:
     sums.index_add_(0, pairs.rows[ids], change.to(sums.dtype))
 
 
-def _project(points: torch.Tensor, K: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """COLMAP pixels ``(P, 2)`` of ``points (P, 3)`` in views ``K (P, 3, 3)``, ``pose (P, 4, 4)``."""
-    image = (K @ ((pose[:, :3, :3] @ points[..., None])[..., 0] + pose[:, :3, 3])[..., None])[..., 0]
-    return image[:, :2] / image[:, 2:].clamp(min=1e-12)
+def _project(points: torch.Tensor, K: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """COLMAP pixels ``(P, 2)`` and camera-frame depths ``(P,)`` of ``points (P, 3)`` in views ``K (P, 3, 3)``,
+    ``pose (P, 4, 4)``."""
+    in_camera = (pose[:, :3, :3] @ points[..., None])[..., 0] + pose[:, :3, 3]
+    image = (K @ in_camera[..., None])[..., 0]
+    return image[:, :2] / image[:, 2:].clamp(min=1e-12), in_camera[:, 2]
 
 
-def _retrack(weight_sets, views, targets, new_point, pixels) -> None:
+def _retrack(weight_sets, views, cameras, targets, new_point, pixels) -> None:
     """Every weight-set entry of the moved points ``targets``: the refined point's projection in that view
     (clamped into the image; entries behind the view keep their pixel). The kept peaks overwrite them after."""
     rows = weight_sets.rows()
@@ -452,11 +459,9 @@ def _retrack(weight_sets, views, targets, new_point, pixels) -> None:
     slot[targets] = torch.arange(len(targets), device=pixels.device)
     entries = torch.nonzero(slot[rows] >= 0)[:, 0]
     view_ids = weight_sets.view_ids[entries].long()
-    all_K, all_pose = _view_tensors(views, pixels.device)
-    points = new_point[slot[rows[entries]]]
-    in_camera = (all_pose[view_ids, :3, :3] @ points[..., None])[..., 0] + all_pose[view_ids, :3, 3]
-    projected = _project(points, all_K[view_ids], all_pose[view_ids])
+    all_K, all_pose = cameras
+    projected, depth = _project(new_point[slot[rows[entries]]], all_K[view_ids], all_pose[view_ids])
     size = torch.as_tensor([[v.width, v.height] for v in views], dtype=torch.float64, device=pixels.device)
-    ahead = in_camera[:, 2] > 0
+    ahead = depth > 0
     entries, projected = entries[ahead], projected[ahead]
     pixels[entries] = torch.minimum(projected.clamp(min=0.0), size[view_ids[ahead]])
