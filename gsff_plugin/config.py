@@ -77,9 +77,10 @@ class BuildConfig:
         "help": "where each view's feature is sampled: the projected Gaussian centre, the paper's argmax pixel, "
                 "or auto (centre with extractors whose maps get refined, such as DISK, else argmax)",
         "choices": ("auto", *SAMPLE_AT)})
-    precision: str = field(default="float32", metadata={
-        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
-                "faster, but 10 % above float32's snowmiku error, docs/THROUGHPUT.md)", "choices": PRECISIONS})
+    precision: str = field(default="auto", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: registration "
+                "2.4x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
+        "choices": PRECISIONS})
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})

@@ -196,7 +196,8 @@ def build_map(
     else:
         selection = select(gaussians, views, config)
     refine = config.refine_settings() if config.refines_points(extractor.has_dense_descriptors) else None
-    recorded = {**config.to_dict(), "refine_points": refine is not None, "device": device,
+    recorded = {**config.to_dict(), "refine_points": refine is not None, "precision": extractor.precision,
+                "device": device,
                 **({"method": selector} if selector else {})}
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded, config.max_size,

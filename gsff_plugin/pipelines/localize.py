@@ -91,9 +91,10 @@ class LocalizerConfig:
         "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
     refine_max_points: int = field(default=MAX_POINTS, metadata={
         "help": "most map points in view a refinement round looks for, spread over the image"})
-    precision: str = field(default="float32", metadata={
-        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX; about 2x "
-                "faster, docs/THROUGHPUT.md)", "choices": PRECISIONS})
+    precision: str = field(default="auto", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: extraction "
+                "2.3x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
+        "choices": PRECISIONS})
     confidence_gate: bool = field(default=True, metadata={
         "help": "judge every pose by the thresholds below (--no-confidence-gate: every pose PnP finds is returned)"})
     min_inliers: int = field(default=70, metadata={"help": "gate: fewest RANSAC inliers of the first pose"})
@@ -143,7 +144,8 @@ class LocalizationResult:
 
     ``inlier_ratio`` = first-pose inliers / matches; ``refine_rotation_deg`` and ``refine_shift`` (camera-centre
     move per median inlier depth) compare the refined pose with the first one (0 without refinement);
-    ``doubts`` lists the gate's failed tests (reason ``low_confidence``).
+    ``doubts`` lists the gate's failed tests (reason ``low_confidence``); ``precision`` the extractor arithmetic
+    that ran (``LocalizerConfig.precision`` resolved: "float32" or "bfloat16").
     """
 
     name: str
@@ -164,6 +166,7 @@ class LocalizationResult:
     match_ms: float = 0.0
     pnp_ms: float = 0.0
     refine_ms: float = 0.0
+    precision: str = ""
 
     def stats(self) -> dict:
         """The JSON-lines record (everything but the pose)."""
@@ -224,7 +227,7 @@ def localize_image(
     result = LocalizationResult(
         name=name, success=False, cam_from_world=None, num_keypoints=len(keypoints.points),
         num_matches=len(matches.query_idx), num_many_to_one=many_to_one_count(matches.map_idx),
-        extract_ms=extract_ms, match_ms=match_ms,
+        extract_ms=extract_ms, match_ms=match_ms, precision=extractor.precision,
     )
     if result.num_matches < MIN_MATCHES:
         result.reason = f"too few matches ({result.num_matches} < {MIN_MATCHES})"
