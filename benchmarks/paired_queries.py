@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import pycolmap
-import torch
 from gsff_plugin.adapters import read_image
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
@@ -127,10 +126,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="write the per-query records here (JSON)")
     parser.add_argument("--threads", type=int, help="torch threads (default: the CLI's policy)")
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    else:
-        apply_thread_policy()
+    apply_thread_policy(args.threads)
     scene = args.data / "real" / "snowmiku_colmap"
     model = pycolmap.Reconstruction(str(scene / "sparse"))
     queries = query_names(sorted(image.name for image in model.images.values()), args.run, args.queries)

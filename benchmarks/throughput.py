@@ -126,10 +126,7 @@ def main() -> None:
     parser.add_argument("--max-queries", type=int)
     parser.add_argument("--threads", type=int, help="torch threads (default: the CLI's policy)")
     args = parser.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    else:
-        apply_thread_policy()
+    apply_thread_policy(args.threads)
     if args.refine_points:
         print(refine_timing(args.refine_points, args.repeats))
         return

@@ -26,6 +26,7 @@ def test_policy_sets_torch_from_the_sampled_idle_cores(monkeypatch):
         monkeypatch.setenv("OMP_NUM_THREADS", "3")
         torch.set_num_threads(2)
         assert threads.apply_thread_policy() == 2 == torch.get_num_threads()
+        assert threads.apply_thread_policy(1) == 1 == torch.get_num_threads()  # asked for: neither rule applies
     finally:
         torch.set_num_threads(before)
 

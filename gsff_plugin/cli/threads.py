@@ -51,10 +51,14 @@ def policy_threads(cores: int, idle: float) -> int:
     return max(1, min(cores, int(idle + IDLE_SHARE)))
 
 
-def apply_thread_policy() -> int:
-    """Set torch's thread count by the module's rule (unless ``OMP_NUM_THREADS`` is set) and return it."""
+def apply_thread_policy(threads: int | None = None) -> int:
+    """Set torch's thread count to ``threads`` when given, else by the module's rule (unless ``OMP_NUM_THREADS``
+    is set), and return it."""
     import torch
 
+    if threads:
+        torch.set_num_threads(threads)
+        return threads
     if os.environ.get("OMP_NUM_THREADS"):
         return torch.get_num_threads()
     cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
