@@ -13,14 +13,18 @@ centre. A moved point's descriptor is re-registered: the contributions of its se
 at the refined point's projections (registration's softmax coefficients, the other views' contributions kept),
 and its tracks become the sub-pixel peaks (kept views) and the refined projections (its other views).
 
-Memory: the windows of descriptors are cached per (point, searched view) pair in float16 while registration
-computes each view's dense map: ``(2 radius + 1)^2 * D * 2`` bytes a pair (12.5 kB for radius 3, D 128).
-The pairs are cut, by point, into chunks of at most ``memory_mb``; the first chunk is filled during
-registration's pass (no extra network pass), each further chunk costs one more pass of the extractor over the
-views its points use. A map has at most ``anchors * children`` points whatever the size of the 3DGS: for
-3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = 1.05M pairs = 13 GB of windows,
-so 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade memory for passes); the peak memory
-is the budget plus one view's dense map and windows.
+Memory: the windows of descriptors are cached in float16 while registration computes each view's dense map,
+for the valid (point, searched view) pairs only: the point in front of the view and its whole window inside the
+image (``window_corners``, the one rule), decided for every pair before any pass from the point's centre, the
+view's pose, intrinsics and size (``searched_pairs``); ``(2 radius + 1)^2 * D * 2`` bytes a pair (12.5 kB for
+radius 3, D 128). The valid pairs are cut, by point, into chunks of at most ``memory_mb``; the first chunk is
+filled during registration's pass (no extra network pass), each further chunk costs one more pass of the
+extractor over the views its points use. A map has at most ``anchors * children`` points whatever the size of the
+3DGS: for 3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = at most 1.05M valid
+pairs = 13 GB of windows, so at most 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade
+memory for passes); the peak memory is the budget plus one view's dense map and windows (and 40 bytes a valid
+pair for the pairs' indices and corners). The statistics' ``searched_pairs`` are the valid pairs (those searched),
+``found_pairs`` those whose peak was kept, ``passes_over_views`` the chunks (registration's pass included).
 
 Distributed (``--workers`` / ``--ray-address``, ``pipelines.mapreduce``): a task of registration also gathers the
 first chunk's windows of the pairs whose view is in its chunk of views (``WindowCache.gather``, ``join``) and
@@ -43,6 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from .aggregation import WeightSets
+from .errors import ExtractorError
 from .progress import progress
 from .refinement import window_peaks
 from .registration import softmax_weights
@@ -70,35 +75,72 @@ class RefineSettings:
 
 @dataclass(frozen=True)
 class Pairs:
-    """The (point, view) pairs one chunk searches: ``entries (P,)`` index the weight sets' entries, ``rows (P,)``
-    the map points, ``view_ids (P,)`` the views; all int64 on the weight sets' device."""
+    """The valid (point, view) pairs one chunk searches (``searched_pairs``): ``entries (P,)`` index the weight
+    sets' entries, ``rows (P,)`` the map points, ``view_ids (P,)`` the views, ``ranks (P,)`` each entry's rank by
+    weight in its point's weight set (0 = largest), ``corners (P, 2)`` the pixel (x, y) holding the centre's
+    projection (``window_corners``); all int64 on the weight sets' device."""
 
     entries: torch.Tensor
     rows: torch.Tensor
     view_ids: torch.Tensor
+    ranks: torch.Tensor
+    corners: torch.Tensor
+
+    def __getitem__(self, index) -> Pairs:
+        return Pairs(self.entries[index], self.rows[index], self.view_ids[index], self.ranks[index],
+                     self.corners[index])
 
     def to(self, device) -> Pairs:
-        return Pairs(self.entries.to(device), self.rows.to(device), self.view_ids.to(device))
+        return Pairs(self.entries.to(device), self.rows.to(device), self.view_ids.to(device), self.ranks.to(device),
+                     self.corners.to(device))
 
 
 @dataclass(frozen=True)
 class WindowPart:
-    """The windows of some valid pairs of one ``WindowCache`` (one view's, or a chunk of views' from a worker):
-    ``ids (Q,)`` int64 the pairs' positions in the cache, ``windows (Q, S*S, D)`` float16, ``corners (Q, 2)``
-    int64 (``WindowCache``'s fields for those pairs); picklable."""
+    """The windows of some pairs of one ``WindowCache`` (one view's, or a chunk of views' from a worker): ``ids
+    (Q,)`` int64 the pairs' positions in the cache, ``windows (Q, S*S, D)`` float16; picklable."""
 
     ids: torch.Tensor
     windows: torch.Tensor
-    corners: torch.Tensor
 
 
-def searched_pairs(weight_sets: WeightSets, num_views: int) -> Pairs:
-    """Per point the ``num_views`` entries of its weight set with the largest weights, as pairs sorted by point."""
+def window_corners(points: torch.Tensor, view: View, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pixels (x, y) ``(N, 2)`` int64 holding the projections of ``points (N, 3)`` in ``view`` and whether
+    each window of radius ``radius`` around them is valid ``(N,)``: the point in front of the view and the whole
+    window inside the image. The one rule for a valid pair."""
+    pixels, depth = project_to_view(points, view)
+    width, height = view.width, view.height
+    corner = torch.floor(torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)).long()
+    valid = (depth > 0) & (corner[:, 0] >= radius) & (corner[:, 0] < width - radius) & (corner[:, 1] >= radius) & (
+        corner[:, 1] < height - radius
+    )
+    return corner, valid
+
+
+def pairs_by_view(view_ids: torch.Tensor, num_views: int) -> list[torch.Tensor]:
+    """Per view the positions (ascending, int64) of the entries of ``view_ids (P,)`` in that view."""
+    order = torch.argsort(view_ids, stable=True)
+    return list(torch.split(order, torch.bincount(view_ids, minlength=num_views).tolist()))
+
+
+def searched_pairs(weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], num_views: int,
+                   radius: int) -> Pairs:
+    """Per point the ``num_views`` entries of its weight set with the largest weights, as pairs sorted by point,
+    less the invalid ones (``window_corners`` of the point's centre ``means (M, 3)``), decided view by view."""
     rows = weight_sets.rows()
     order = torch.argsort(2.0 * rows.double() - weight_sets.weights.double(), stable=True)  # weights in (0, 1]
     rank = torch.arange(len(order), device=rows.device) - weight_sets.offsets[rows[order]]
-    entries = order[rank < num_views]
-    return Pairs(entries, rows[entries], weight_sets.view_ids[entries].long())
+    top = rank < num_views
+    entries = order[top]
+    pairs = Pairs(entries, rows[entries], weight_sets.view_ids[entries].long(), rank[top],
+                  torch.zeros(len(entries), 2, dtype=torch.int64, device=rows.device))
+    valid = torch.zeros(len(entries), dtype=torch.bool, device=rows.device)
+    by_view = pairs_by_view(pairs.view_ids, len(views))
+    for v, ids in enumerate(progress(by_view, desc="point refinement: valid pairs", unit="view")):
+        if len(ids):
+            corner, ok = window_corners(means[pairs.rows[ids]], views[v], radius)
+            pairs.corners[ids], valid[ids] = corner.to(rows.device), ok.to(rows.device)
+    return pairs[valid]
 
 
 def chunk_bounds(pairs: Pairs, pair_bytes: int, memory_mb: int) -> list[tuple[int, int]]:
@@ -117,25 +159,21 @@ def chunk_bounds(pairs: Pairs, pair_bytes: int, memory_mb: int) -> list[tuple[in
 
 
 class WindowCache:
-    """Float16 windows ``(P, S*S, D)`` of descriptors around the centres' projections, for one chunk of pairs.
+    """Float16 windows ``(P, S*S, D)`` of descriptors around the centres' projections, for one chunk of pairs
+    (all valid: ``searched_pairs``).
 
     ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``): it
-    ``gather``s them into a ``WindowPart`` and ``write``s that in (the windows are allocated on the first part,
-    ``release`` frees them); a worker of a distributed build gathers the parts of its chunk of views, ``join``s
-    them and the driver writes the result. ``corners (P, 2)`` int64 is the pixel (x, y) holding each projection,
-    ``valid (P,)`` whether the point is in front of the view and its whole window inside the image (only valid
-    pairs are filled); ``seconds`` the time spent in ``collect``.
+    ``gather``s them into a ``WindowPart`` and ``write``s that in (the windows, one row per pair, are allocated on
+    the first part, ``release`` frees them); a worker of a distributed build gathers the parts of its chunk of
+    views, ``join``s them and the driver writes the result. ``seconds``: the time spent in ``collect``.
     """
 
     def __init__(self, pairs: Pairs, means: torch.Tensor, views: Sequence[View], radius: int, dim: int) -> None:
         self.pairs, self.means, self.views, self.radius, self.dim = pairs, means, views, radius, dim
-        device = pairs.rows.device
         self.windows: torch.Tensor | None = None
         self.filled = False
         self.seconds = 0.0
-        self.corners = torch.zeros(len(pairs.rows), 2, dtype=torch.int64, device=device)
-        self.valid = torch.zeros(len(pairs.rows), dtype=torch.bool, device=device)
-        self.by_view = [torch.nonzero(pairs.view_ids == v)[:, 0] for v in range(len(views))]
+        self.by_view = pairs_by_view(pairs.view_ids, len(views))
 
     @staticmethod
     def pair_bytes(radius: int, dim: int) -> int:
@@ -159,23 +197,22 @@ class WindowCache:
             self.collect(v, dense_for_view(v))
 
     def gather(self, view_index: int, dense: torch.Tensor) -> WindowPart:
-        """The windows of the valid pairs of view ``view_index`` in its dense map ``dense (D, H, W)``, on the
-        pairs' device (nothing is written)."""
+        """The windows of the pairs of view ``view_index`` in its dense map ``dense (D, H, W)`` (the view's size),
+        on the pairs' device (nothing is written)."""
         device = self.pairs.rows.device
         dim, height, width = dense.shape
+        view = self.views[view_index]
+        if (width, height) != (view.width, view.height):
+            raise ExtractorError(f"view {view.name}: the extractor's dense map is {width}x{height} px, the image "
+                                 f"{view.width}x{view.height} px; dense_descriptors must keep the image's size")
         r = self.radius
         ids = self.by_view[view_index]
-        pixels, depth = project_to_view(self.means[self.pairs.rows[ids]], self.views[view_index])
-        corner = torch.floor(torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)).long()
-        ok = (depth > 0) & (corner[:, 0] >= r) & (corner[:, 0] < width - r) & (corner[:, 1] >= r) & (
-            corner[:, 1] < height - r
-        )
-        ids, corner = ids[ok.to(ids.device)], corner[ok].to(ids.device)
+        corner = self.pairs.corners[ids]
         offsets = torch.arange(-r, r + 1, device=dense.device)
         window = (offsets[:, None] * width + offsets[None, :]).reshape(-1)
         windows = torch.empty(len(ids), window.numel(), self.dim, dtype=torch.float16, device=device)
         if not len(ids):
-            return WindowPart(ids, windows, corner)
+            return WindowPart(ids, windows)
         # one float16 channels-last copy of the map, then every window row is one contiguous descriptor
         # (gathering the channels-first map's columns took 2.6 times as long at 7000 pairs of a 480x360 view)
         flat = torch.empty(height * width, dim, dtype=torch.float16, device=dense.device)
@@ -185,19 +222,18 @@ class WindowCache:
             centre = (corner[start:stop, 1] * width + corner[start:stop, 0]).to(dense.device)
             gathered = flat.index_select(0, (centre[:, None] + window).reshape(-1)).view(-1, window.numel(), dim)
             windows[start:stop] = gathered.to(device)
-        return WindowPart(ids, windows, corner)
+        return WindowPart(ids, windows)
 
     def join(self, parts: Sequence[WindowPart]) -> WindowPart:
         """``parts`` (``gather``'s, of distinct views) as one part on the CPU: what a worker sends back."""
         if not parts:
             side = 2 * self.radius + 1
-            empty = torch.zeros(0, dtype=torch.int64)
-            parts = [WindowPart(empty, torch.zeros(0, side * side, self.dim, dtype=torch.float16), empty.view(0, 2))]
-        return WindowPart(torch.cat([p.ids.cpu() for p in parts]), torch.cat([p.windows.cpu() for p in parts]),
-                          torch.cat([p.corners.cpu() for p in parts]))
+            parts = [WindowPart(torch.zeros(0, dtype=torch.int64),
+                                torch.zeros(0, side * side, self.dim, dtype=torch.float16))]
+        return WindowPart(torch.cat([p.ids.cpu() for p in parts]), torch.cat([p.windows.cpu() for p in parts]))
 
     def write(self, part: WindowPart) -> None:
-        """Write ``part`` (``gather``'s or ``join``'s) into the cache; its pairs become valid."""
+        """Write ``part`` (``gather``'s or ``join``'s) into the cache."""
         self.filled = True
         if not len(part.ids):
             return
@@ -205,23 +241,17 @@ class WindowCache:
         if self.windows is None:
             self.windows = torch.zeros(len(self.pairs.rows), *part.windows.shape[1:], dtype=torch.float16,
                                        device=device)
-        ids = part.ids.to(device)
-        self.windows[ids] = part.windows.to(device)
-        self.corners[ids] = part.corners.to(device)
-        self.valid[ids] = True
+        self.windows[part.ids.to(device)] = part.windows.to(device)
 
 
 def make_caches(
     weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], settings: RefineSettings, dim: int
 ) -> list[WindowCache]:
-    """One (unfilled, unallocated) cache per chunk of the searched pairs, each within ``settings.memory_mb``."""
-    pairs = searched_pairs(weight_sets, settings.views)
-    bounds = chunk_bounds(pairs, WindowCache.pair_bytes(settings.radius, dim), settings.memory_mb)
-    return [
-        WindowCache(Pairs(pairs.entries[a:b], pairs.rows[a:b], pairs.view_ids[a:b]), means, views,
-                    settings.radius, dim)
-        for a, b in bounds
-    ]
+    """One (unfilled, unallocated) cache per chunk of the valid searched pairs, each within ``settings.memory_mb``
+    (one empty cache where no pair is valid)."""
+    pairs = searched_pairs(weight_sets, means, views, settings.views, settings.radius)
+    bounds = chunk_bounds(pairs, WindowCache.pair_bytes(settings.radius, dim), settings.memory_mb) or [(0, 0)]
+    return [WindowCache(pairs[a:b], means, views, settings.radius, dim) for a, b in bounds]
 
 
 def window_bilinear(windows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
@@ -366,9 +396,9 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, 
         part = slice(start, start + CHUNK_POINTS)
         scores = torch.bmm(cache.windows[part].float(), descriptors[rows[part], :, None])[..., 0]
         keep, offsets, _ = window_peaks(scores.view(-1, side, side), settings.min_score)
-        found[part] = keep & cache.valid[part]
-        peaks[part] = (cache.corners[part] - r + 0.5).double() + offsets.double()
-    record["searched_pairs"] += int(cache.valid.sum())
+        found[part] = keep
+        peaks[part] = (pairs.corners[part] - r + 0.5).double() + offsets.double()
+    record["searched_pairs"] += len(rows)
     record["found_pairs"] += int(found.sum())
     # 2. points with enough observations, padded to (N, V)
     count = torch.zeros(len(xyz), dtype=torch.long, device=device).index_add_(0, rows, found.long())
@@ -377,11 +407,8 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, 
         return
     slot = torch.full((len(xyz),), -1, dtype=torch.long, device=device)
     slot[candidates] = torch.arange(len(candidates), device=device)
-    first = torch.zeros(len(xyz) + 1, dtype=torch.long, device=device)
-    first[1:] = torch.cumsum(torch.bincount(rows, minlength=len(xyz)), 0)
-    column = torch.arange(len(rows), device=device) - first[rows]
     use = found & (slot[rows] >= 0)
-    at = (slot[rows[use]], column[use])
+    at = (slot[rows[use]], pairs.ranks[use])
     shape = (len(candidates), settings.views)
     observations = torch.zeros(*shape, 2, dtype=torch.float64, device=device)
     mask = torch.zeros(shape, dtype=torch.bool, device=device)
@@ -427,13 +454,13 @@ def _reregister(cache, cameras, targets, new_point, coefficients, sums) -> None:
     side = 2 * r + 1
     slot = torch.full((len(sums),), -1, dtype=torch.long, device=sums.device)
     slot[targets] = torch.arange(len(targets), device=sums.device)
-    ids = torch.nonzero(cache.valid & (slot[pairs.rows] >= 0))[:, 0]
+    ids = torch.nonzero(slot[pairs.rows] >= 0)[:, 0]
     if not len(ids):
         return
     all_K, all_pose = cameras
     K, pose = all_K[pairs.view_ids[ids]], all_pose[pairs.view_ids[ids]]
     means = cache.means[pairs.rows[ids]].double()
-    base = (cache.corners[ids] - r).double()
+    base = (pairs.corners[ids] - r).double()
     old = _project(means, K, pose)[0] - 0.5 - base
     new = _project(new_point[slot[pairs.rows[ids]]], K, pose)[0] - 0.5 - base
     inside = ((new >= 0) & (new <= side - 1)).all(1)

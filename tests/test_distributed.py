@@ -157,7 +157,8 @@ views to move; 1482 of its 8023 points do."""
 @pytest.fixture(scope="module")
 def refined_references(tiny_scene_dir, tmp_path_factory):
     """Single-process refined maps of the tiny scene by ``refine_memory_mb``: 2048 (one window cache, filled during
-    registration) and 40 (4 caches of about 3300 pairs, 12.5 kB each: 3 further passes over the views)."""
+    registration) and 40 (3 caches of at most 3343 of its about 9100 valid pairs, 12.5 kB each: 2 further passes
+    over the views)."""
     out = tmp_path_factory.mktemp("refined")
     return {mb: build(tiny_scene_dir, out / str(mb), refine_memory_mb=mb, **REFINE) for mb in (2048, 40)}
 
@@ -179,7 +180,7 @@ def assert_same_refined(built, single, unrefined) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("memory_mb, passes", [(2048, 1), (40, 4)])
+@pytest.mark.parametrize("memory_mb, passes", [(2048, 1), (40, 3)])
 def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tiny_scene_dir, tiny_reference,
                                                                           refined_references, tmp_path, memory_mb,
                                                                           passes):

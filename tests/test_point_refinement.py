@@ -50,6 +50,20 @@ def make_views() -> list[View]:
     return views
 
 
+def window_inside(points: np.ndarray, views: list[View], radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per (point, view) ``(N, V)``: whether the point is in front of the view with its window of ``radius`` px
+    around the pixel holding its projection inside the image, and that pixel ``(N, V, 2)`` (x, y); in numpy."""
+    inside = np.zeros((len(points), len(views)), dtype=bool)
+    pixel = np.zeros((len(points), len(views), 2), dtype=np.int64)
+    for v, view in enumerate(views):
+        camera = points @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = np.floor((camera @ view.K.T)[:, :2] / camera[:, 2:])
+        inside[:, v] = (camera[:, 2] > 0) & np.all((xy >= radius) & (xy < np.array([WIDTH, HEIGHT]) - radius), 1)
+        pixel[inside[:, v], v] = xy[inside[:, v]].astype(np.int64)
+    return inside, pixel
+
+
 def plane_descriptors(xy: torch.Tensor) -> torch.Tensor:
     return F.normalize(torch.cos(xy.double() @ FREQUENCIES.T + PHASES), dim=-1).float()
 
@@ -177,24 +191,70 @@ def test_a_small_memory_budget_gives_the_same_points_in_more_passes(scene):
     np.testing.assert_allclose(several.descriptors, one.descriptors, atol=1e-6)
 
 
+def wide_grid(columns: int, rows: int, half_x: float, half_y: float) -> torch.Tensor:
+    """A grid of plane points over [-half_x, half_x] x [-half_y, half_y], wide enough that the outer ones are near
+    or past the images' borders (invalid in some or all views)."""
+    grid = torch.stack(torch.meshgrid(torch.linspace(-half_x, half_x, columns), torch.linspace(-half_y, half_y, rows),
+                                      indexing="ij"), -1).reshape(-1, 2).double()
+    return torch.cat([grid, torch.full((len(grid), 1), DEPTH, dtype=torch.float64)], 1)
+
+
 def test_windows_gathered_by_chunks_of_views_and_written_equal_the_collected_ones(scene):
     """What a distributed build does (``pipelines.mapreduce``): workers ``gather`` and ``join`` the windows of their
-    chunk of views, the driver ``write``s the (pickled) parts; the cache equals one filled by ``collect``."""
+    chunk of views, the driver ``write``s the (pickled) parts; the cache equals one filled by ``collect``. Only the
+    valid pairs (in front, window inside the image: the numpy oracle ``window_inside``) get a window, and each
+    window is the dense map's (2r+1)^2 block around the projection's pixel."""
     views, _ = scene
-    grid = torch.stack(torch.meshgrid(torch.linspace(-1.3, 1.3, 7), torch.linspace(-1.0, 1.0, 5), indexing="ij"), -1)
-    surface = torch.cat([grid.reshape(-1, 2).double(), torch.full((35, 1), DEPTH, dtype=torch.float64)], 1)
+    surface = wide_grid(7, 5, 1.3, 1.0)
     selection = make_selection(views, surface, torch.full((35,), 0.1), [list(range(6))] * 35)
     extractor = PlaneExtractor(views)
     dense = [extractor.dense_descriptors(load(views)(view)) for view in views]
-    settings = RefineSettings(radius=4)  # the grid's outer points are near or past the images' borders: invalid
+    r = 4
+    settings = RefineSettings(radius=r)
     collected, written, worker = (make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
                                   for _ in range(3))
     collected.fill(lambda v: dense[v], "test")
     for chunk in ([0, 1], [2, 3, 4], [5]):
         written.write(pickle.loads(pickle.dumps(worker.join([worker.gather(v, dense[v]) for v in chunk]))))
-    assert worker.windows is None and 0 < int(collected.valid.sum()) < len(collected.valid)
-    assert written.filled and torch.equal(written.valid, collected.valid)
-    assert torch.equal(written.corners, collected.corners) and torch.equal(written.windows, collected.windows)
+    inside, pixel = window_inside(selection.gaussians.means.double().numpy(), views, r)
+    assert 0 < inside.sum() < inside.size  # 210 searched pairs, some invalid
+    assert worker.windows is None and written.filled
+    assert collected.windows.shape == (inside.sum(), (2 * r + 1) ** 2, DIM)  # one window per valid pair, no more
+    assert torch.equal(written.windows, collected.windows)
+    pairs = collected.pairs
+    searched = sorted(zip(pairs.rows.tolist(), pairs.view_ids.tolist(), strict=True))
+    assert searched == list(zip(*np.nonzero(inside), strict=True))
+    for i, (row, v) in enumerate(zip(pairs.rows.tolist(), pairs.view_ids.tolist(), strict=True)):
+        x, y = pixel[row, v]
+        block = dense[v][:, y - r : y + r + 1, x - r : x + r + 1].permute(1, 2, 0).reshape(-1, DIM)
+        assert torch.equal(collected.windows[i], block.half()), (row, v)
+
+
+def test_the_memory_budget_counts_the_valid_pairs_only(scene):
+    """Many searched pairs are invalid (the wide grid's outer points project near or past some views' borders):
+    a budget that holds the valid pairs' windows but not all pairs' gives one pass (registration's) and the
+    refined map of a huge budget."""
+    views, _ = scene
+    surface = wide_grid(9, 7, 1.5, 1.1)
+    centres = (surface - torch.tensor([0.0, 0.0, OFFSET], dtype=torch.float64)).numpy()
+    seen = window_inside(centres, views, 0)[0]  # the weight sets: the views the centre projects into
+    surface, centres, seen = surface[seen.any(1)], centres[seen.any(1)], seen[seen.any(1)]
+    lists, extents = [np.nonzero(row)[0].tolist() for row in seen], torch.full((len(surface),), 0.1)
+    r = 10
+    inside = window_inside(centres, views, r)[0] & seen
+    pair_bytes = (2 * r + 1) ** 2 * DIM * 2
+    memory_mb = -(-int(inside.sum()) * pair_bytes // 2**20)
+    assert memory_mb * 2**20 // pair_bytes < 0.7 * seen.sum()  # the budget holds under 70% of all pairs
+    tight = build(views, surface, extents, lists, refine_radius=r, refine_memory_mb=memory_mb)
+    huge = build(views, surface, extents, lists, refine_radius=r)
+    for built in (tight, huge):
+        assert built.stats["point_refinement"]["passes_over_views"] == 1
+        assert built.stats["point_refinement"]["searched_pairs"] == inside.sum()
+    assert tight.stats["point_refinement"] == huge.stats["point_refinement"]
+    assert tight.stats["point_refinement"]["points_moved"] > 10
+    np.testing.assert_array_equal(tight.xyz, huge.xyz)
+    np.testing.assert_array_equal(tight.descriptors, huge.descriptors)
+    np.testing.assert_array_equal(tight.observations.pixels_xy, huge.observations.pixels_xy)
 
 
 def test_triangulation_recovers_a_point_from_exact_projections():
@@ -207,18 +267,33 @@ def test_triangulation_recovers_a_point_from_exact_projections():
     np.testing.assert_allclose(triangulate(observations, mask, Ks, poses).numpy(), point.numpy(), atol=1e-9)
 
 
-def test_searched_pairs_take_the_largest_weights_and_chunks_keep_points_whole():
+def test_searched_pairs_take_the_largest_weights_and_drop_the_invalid_ones_and_chunks_keep_points_whole():
     sets = WeightSets(
         offsets=torch.tensor([0, 3, 4, 8]), view_ids=torch.tensor([0, 1, 2, 0, 0, 1, 2, 3], dtype=torch.int32),
         weights=torch.tensor([0.2, 0.9, 0.5, 0.3, 0.1, 0.4, 0.8, 0.6]), pixels=torch.zeros(8, dtype=torch.int32),
         counts=torch.tensor([3, 1, 4]), psi=torch.zeros(3),
     )
-    pairs = searched_pairs(sets, 2)
+    means = torch.tensor([[0.0, 0.0, DEPTH]] * 3)  # at the centre of views at the origin: pixel (64, 48)
+    facing = [View(f"v{i}", f"v{i}.png", K, np.eye(4), WIDTH, HEIGHT) for i in range(4)]
+    pairs = searched_pairs(sets, means, facing, 2, radius=3)
     assert pairs.entries.tolist() == [1, 2, 3, 6, 7]
     assert pairs.rows.tolist() == [0, 0, 1, 2, 2]
+    assert pairs.ranks.tolist() == [0, 1, 0, 0, 1]
+    assert pairs.corners.tolist() == [[WIDTH // 2, HEIGHT // 2]] * 5
     assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=2) == [(0, 2), (2, 3), (3, 5)]
     assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=1) == [(0, 2), (2, 3), (3, 5)]
     assert chunk_bounds(pairs, pair_bytes=2**20, memory_mb=3) == [(0, 3), (3, 5)]
+    # view 2 moved 1.19 units right: the points at x = 64 - 100 * 1.19 / 2 = 4.5 (pixel 4), inside a window of radius
+    # 4, 1 px short of one of radius 5; view 3 turned round (the points behind it)
+    shifted, behind = np.eye(4), np.diag([-1.0, 1.0, -1.0, 1.0])
+    shifted[0, 3] = -1.19
+    views = facing[:2] + [View("v2", "v2.png", K, shifted, WIDTH, HEIGHT), View("v3", "v3.png", K, behind, WIDTH,
+                                                                                    HEIGHT)]
+    pairs = searched_pairs(sets, means, views, 2, radius=4)
+    assert pairs.entries.tolist() == [1, 2, 3, 6] and pairs.ranks.tolist() == [0, 1, 0, 0]
+    assert pairs.corners.tolist() == [[64, 48], [4, 48], [64, 48], [4, 48]]
+    pairs = searched_pairs(sets, means, views, 2, radius=5)
+    assert pairs.entries.tolist() == [1, 3] and pairs.ranks.tolist() == [0, 0]
 
 
 def test_refined_tracks_are_the_exported_model_and_features(scene, tmp_path):

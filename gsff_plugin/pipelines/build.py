@@ -66,9 +66,10 @@ def map_from_selection(
     ``worker_device`` and read the images from the views' paths), else in this process.
     ``refine``: run the point refinement (``point_refinement``) with these settings after registration, from the
     dense maps registration computes (with ``executor``: in its tasks, and the further passes too); its seconds
-    go to ``timings['point_refinement']`` (the window gathering during registration included, and taken out of
-    ``registration``; with ``executor`` that gathering stays in ``registration``), its statistics to
-    ``stats['point_refinement']``, and the refined points and tracks into the map.
+    go to ``timings['point_refinement']`` (the choice of the valid pairs and the window gathering during
+    registration included, the gathering taken out of ``registration``; with ``executor`` that gathering stays in
+    ``registration``), its statistics to ``stats['point_refinement']``, and the refined points and tracks into the
+    map.
     """
     if sample_at == "auto":
         sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
@@ -79,7 +80,9 @@ def map_from_selection(
         )
     sets = selection.weight_sets
     means = selection.gaussians.means
+    clock = time.perf_counter()
     caches = make_caches(sets, means, views, refine, extractor.dim) if refine is not None else []
+    making = time.perf_counter() - clock
     clock = time.perf_counter()
     if executor is None:
         descriptors = register_descriptors(
@@ -112,7 +115,7 @@ def map_from_selection(
             torch.from_numpy(observations.pixels_xy).to(means.device), views, caches, fill, refine,
         )
         timings["registration"] = registration_seconds - gathered
-        timings["point_refinement"] = gathered + time.perf_counter() - clock
+        timings["point_refinement"] = making + gathered + time.perf_counter() - clock
         xyz, descriptors = refined.xyz, torch.nn.functional.normalize(refined.descriptor_sums, dim=1)
         observations = Observations(observations.offsets, observations.view_ids, refined.pixels.cpu(),
                                     observations.weights)
