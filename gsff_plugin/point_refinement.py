@@ -22,9 +22,10 @@ filled during registration's pass (no extra network pass), each further chunk co
 extractor over the views its points use. A map has at most ``anchors * children`` points whatever the size of the
 3DGS: for 3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = at most 1.05M valid
 pairs = 13 GB of windows, so at most 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade
-memory for passes); the peak memory is the budget plus one view's dense map and windows (and 40 bytes a valid
-pair for the pairs' indices and corners). The statistics' ``searched_pairs`` are the valid pairs (those searched),
-``found_pairs`` those whose peak was kept, ``passes_over_views`` the chunks (registration's pass included).
+memory for passes); the peak memory is the budget plus one view's dense map and windows (and under 60 bytes a
+searched pair for the pairs' indices, ranks and corners). In the statistics, ``searched_pairs`` counts the valid
+pairs (the ones searched), ``found_pairs`` those whose peak was kept, ``passes_over_views`` the chunks
+(registration's pass included).
 
 Distributed (``--workers`` / ``--ray-address``, ``pipelines.mapreduce``): a task of registration also gathers the
 first chunk's windows of the pairs whose view is in its chunk of views (``WindowCache.gather``, ``join``) and
