@@ -55,7 +55,7 @@ from real_scenes import (
 
 from gsff_plugin import logger
 from gsff_plugin.config import BuildConfig
-from gsff_plugin.features import get_extractor
+from gsff_plugin.features import PRECISIONS, Extractor, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import LocalizerConfig, localize_image
@@ -183,10 +183,11 @@ def row_config(row: str, features: str, **overrides) -> BuildConfig:
     raise ValueError(f"row {row!r} has no BuildConfig")
 
 
-def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features: str, work: Path,
+def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, extractor: Extractor, work: Path,
               device: str, map_name: str = "") -> tuple[GSFFMap, float]:
     """The map of one row on one scene folder and its mapping seconds (inputs to finished map, not writing).
-    The Gaussian rows' maps are also written to ``work/maps/<scene>/<map_name or row>``."""
+    The Gaussian rows' maps are also written to ``work/maps/<scene>/<map_name or row>``; the SfM map's
+    keypoints come from ``extractor`` (the queries' one)."""
     start = time.perf_counter()
     if row in ("split", "split-refine", "plug", "proj-avg", "nn-upsampling"):
         gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians,
@@ -194,8 +195,8 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, features:
                              config=config, selector=None if row in ("split", "split-refine", "plug") else row)
         return gsff_map, float(gsff_map.stats["total_seconds"])
     views = load_views(scene.colmap_dir, scene.images_dir, max_size=BuildConfig().max_size)
-    gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), get_extractor(features, device),
-                             BuildConfig().max_size, SfMConfig())
+    gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), extractor, BuildConfig().max_size,
+                             SfMConfig())
     return gsff_map, time.perf_counter() - start
 
 
@@ -248,13 +249,13 @@ def localize_scene(gsff_map: GSFFMap, scene: SceneFiles, config: LocalizerConfig
     return estimates, records
 
 
-def run_row(row, scenes, config, features, localizer, work, device, shared: SharedDetections,
+def run_row(row, scenes, config, localizer, work, device, shared: SharedDetections,
             map_name: str = "") -> dict:
     """Build and localize one row on every folder of a scene (folds pooled); the row's table entry, with every
     query's errors (``queries``: name -> [metres, degrees], inf / 180 when not localized)."""
     gt, estimates, records, points, megabytes, seconds, database, stages = {}, {}, [], [], [], [], [], []
     for scene in scenes:
-        gsff_map, mapping_seconds = build_row(row, scene, config, features, work, device, map_name)
+        gsff_map, mapping_seconds = build_row(row, scene, config, shared.extractor, work, device, map_name)
         with shared:
             found, per_query = localize_scene(gsff_map, scene, localizer, shared, device)
         gt.update(scene.gt_poses())
@@ -413,15 +414,16 @@ def sweep_configs() -> list[tuple[str, str, BuildConfig | None, dict]]:
 
 def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfig) -> str:
     scenes = prepare(scene_spec, work, args.features, args.data)
-    shared = SharedDetections(get_extractor(args.features, args.device))
+    shared = SharedDetections(get_extractor(args.features, args.device, args.precision))
     done: dict[tuple, dict] = {}
     rows = []
     for series, row, values in sweep_configs():
-        config = row_config(row, args.features, **{"sample_at": args.sample_at, **values})
+        config = row_config(row, args.features, **{"sample_at": args.sample_at, "precision": args.precision,
+                                                    **values})
         key = (row, config)
         if key not in done:
             logger.info("sweep %s: %s %s", series, row, values)
-            done[key] = run_row(row, scenes, config, args.features, localizer, work, args.device, shared,
+            done[key] = run_row(row, scenes, config, localizer, work, args.device, shared,
                                 map_name=f"sweep-{row}")
         rows.append((series, row, values, done[key]))
     lines = [f"### sweep on {scene_spec.name}", "", "| series | method | setting | median cm / deg | 5cm/5deg | "
@@ -476,17 +478,20 @@ def main() -> None:
                         help="where registration samples the features (argmax: the paper's)")
     parser.add_argument("--localizer", choices=["sparse", "default", "fast"], default="sparse",
                         help="localizer preset (sparse: STDLoc's, no refinement)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="extractor arithmetic of every map and query (auto: bfloat16 DISK on AMX CPUs, the "
+                             "project's default; tables before December 2026 are float32)")
     args = parser.parse_args()
     logger.setLevel(logging.WARNING)
     suite = "quick" if args.quick else args.suite
     args.out = args.out or str(args.work / f"accuracy-{suite}{'-sweep' if args.sweep else ''}.md")
-    localizer = LocalizerConfig.preset(args.localizer)
+    localizer = LocalizerConfig.preset(args.localizer, precision=args.precision)
     start = time.perf_counter()
     load = os.getloadavg()[0]
     specs = [s for s in SUITES[suite] if args.scenes is None or s.name in args.scenes]
     header = [f"## accuracy benchmark ({suite}{', sweep' if args.sweep else ''})", "",
               f"Features {args.features} at 640 px for every row and query, sampled at {args.sample_at}; localizer "
-              f"{args.localizer} {localizer}; device "
+              f"{args.localizer} {localizer}; precision {args.precision}; device "
               f"{args.device}; load average at start {load:.1f}.", ""]
     if args.sweep:
         body = run_sweep(next(s for s in specs if s.kind == "synthetic"), args, args.work, localizer)
@@ -495,16 +500,16 @@ def main() -> None:
         results, sections = {}, []
         for spec in specs:
             scenes = prepare(spec, args.work, args.features, args.data)
-            shared = SharedDetections(get_extractor(args.features, args.device))
+            shared = SharedDetections(get_extractor(args.features, args.device, args.precision))
             results[spec.name] = []
             for row in args.rows:
                 split = [e for e in results[spec.name] if e["row"] == "split"]
-                overrides = {"sample_at": args.sample_at}
+                overrides = {"sample_at": args.sample_at, "precision": args.precision}
                 if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent
                     overrides["anchors"] = max(1, round(split[0]["map_points"] / 4))
                 config = None if row == "sfm" else row_config(row, args.features, **overrides)
                 clock = time.perf_counter()
-                results[spec.name].append(run_row(row, scenes, config, args.features, localizer, args.work,
+                results[spec.name].append(run_row(row, scenes, config, localizer, args.work,
                                                   args.device, shared))
                 print(f"{spec.name:>22} {LABELS[row]:>22}: {table_row('', results[spec.name][-1])} "
                       f"({time.perf_counter() - clock:.0f} s)", flush=True)

@@ -128,7 +128,7 @@ def measure(scenes: dict, maps: dict, config: LocalizerConfig, device: str, reco
     pairs = [pair for pair in pairs if pair[0] in maps]
     gt = {name: scene.gt_poses() for name, scene in scenes.items()}
     records = []
-    shared = SharedDetections(get_extractor(DEFAULT_EXTRACTOR, device))
+    shared = SharedDetections(get_extractor(DEFAULT_EXTRACTOR, device, config.precision))
     with shared, LineLog(records_path) as log:
         for index, (map_name, source, true, (name, image, camera)) in enumerate(pairs):
             result = localize_image(maps[map_name], image, camera, config, name=name, device=device)

@@ -214,6 +214,16 @@ def test_precision_auto_is_bfloat16_for_disk_on_an_amx_cpu_only():
         get_extractor("disk", "cpu", "half")
 
 
+def test_auto_shares_the_model_of_the_arithmetic_it_resolves_to():
+    """One model per arithmetic: "auto" and the precision it means here give the same cached extractor (so a
+    wrapper on one, as the benchmarks' shared detections, is the one localize_image calls), the other is another."""
+    disk_auto = get_extractor("disk", "cpu", "auto")
+    assert disk_auto is get_extractor("disk", "cpu", disk_auto.precision)
+    other = "float32" if disk_auto.precision == "bfloat16" else "bfloat16"
+    assert get_extractor("disk", "cpu", other) is not disk_auto
+    assert get_extractor("aliked-t16", "cpu", "auto") is get_extractor("aliked-t16", "cpu", "float32")
+
+
 BFLOAT16_PHOTOS = [SNOWMIKU / "images" / PAIR[0], SNOWMIKU / "images" / "20240212_004005.jpg",
                    LUND / "images" / "DSC_0001.JPG"]
 KEYPOINTS_KEPT = 0.95

@@ -22,7 +22,7 @@ DEFAULT_EXTRACTOR = "disk"
 """The extractor whose maps localize real photos best (docs/FEATURES.md has the comparison)."""
 
 _FACTORIES: dict[str, Callable[[torch.device, str], Extractor]] = {}
-_CACHE: dict[tuple[str, str], Extractor] = {}
+_CACHE: dict[tuple[str, str, str], Extractor] = {}
 _LOCK = threading.Lock()
 
 
@@ -66,7 +66,9 @@ def get_extractor(name: str, device: str | torch.device = "cpu", precision: str 
     key = (name, str(device), precision)
     with _LOCK:
         if key not in _CACHE:
-            _CACHE[key] = _FACTORIES[name](device, precision)
+            extractor = _FACTORIES[name](device, precision)
+            # one model per arithmetic: "auto" shares the model of the precision it resolved to
+            _CACHE[key] = _CACHE.setdefault((name, str(device), extractor.precision), extractor)
         return _CACHE[key]
 
 
