@@ -15,7 +15,7 @@ and its tracks become the sub-pixel peaks (kept views) and the refined projectio
 
 Memory: the windows of descriptors are cached in float16 while registration computes each view's dense map,
 for the valid (point, searched view) pairs only: the point in front of the view and its whole window inside the
-image (``window_corners``, the one rule), decided for every pair before any pass from the point's centre, the
+image (``valid_windows``, the one rule), decided for every pair before any pass from the point's centre, the
 view's pose, intrinsics and size (``searched_pairs``); ``(2 radius + 1)^2 * D * 2`` bytes a pair (12.5 kB for
 radius 3, D 128). The valid pairs are cut, by point, into chunks of at most ``memory_mb``; the first chunk is
 filled during registration's pass (no extra network pass), each further chunk costs one more pass of the
@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from .aggregation import WeightSets
 from .errors import ExtractorError
 from .progress import progress
-from .refinement import window_peaks
+from .refinement import window_corners, window_peaks
 from .registration import softmax_weights
 from .views import View, project_to_view
 
@@ -79,7 +79,7 @@ class Pairs:
     """The valid (point, view) pairs one chunk searches (``searched_pairs``): ``entries (P,)`` index the weight
     sets' entries, ``rows (P,)`` the map points, ``view_ids (P,)`` the views, ``ranks (P,)`` each entry's rank by
     weight in its point's weight set (0 = largest), ``corners (P, 2)`` the pixel (x, y) holding the centre's
-    projection (``window_corners``); all int64 on the weight sets' device."""
+    projection (``valid_windows``); all int64 on the weight sets' device."""
 
     entries: torch.Tensor
     rows: torch.Tensor
@@ -105,17 +105,13 @@ class WindowPart:
     windows: torch.Tensor
 
 
-def window_corners(points: torch.Tensor, view: View, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+def valid_windows(points: torch.Tensor, view: View, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The pixels (x, y) ``(N, 2)`` int64 holding the projections of ``points (N, 3)`` in ``view`` and whether
     each window of radius ``radius`` around them is valid ``(N,)``: the point in front of the view and the whole
-    window inside the image. The one rule for a valid pair."""
+    window inside the image (``refinement.window_corners``). The rule for a valid pair."""
     pixels, depth = project_to_view(points, view)
-    width, height = view.width, view.height
-    corner = torch.floor(torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)).long()
-    valid = (depth > 0) & (corner[:, 0] >= radius) & (corner[:, 0] < width - radius) & (corner[:, 1] >= radius) & (
-        corner[:, 1] < height - radius
-    )
-    return corner, valid
+    corner, inside = window_corners(pixels, view.width, view.height, radius)
+    return corner, (depth > 0) & inside
 
 
 def pairs_by_view(view_ids: torch.Tensor, num_views: int) -> list[torch.Tensor]:
@@ -127,7 +123,7 @@ def pairs_by_view(view_ids: torch.Tensor, num_views: int) -> list[torch.Tensor]:
 def searched_pairs(weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], num_views: int,
                    radius: int) -> Pairs:
     """Per point the ``num_views`` entries of its weight set with the largest weights, as pairs sorted by point,
-    less the invalid ones (``window_corners`` of the point's centre ``means (M, 3)``), decided view by view."""
+    less the invalid ones (``valid_windows`` of the point's centre ``means (M, 3)``), decided view by view."""
     rows = weight_sets.rows()
     order = torch.argsort(2.0 * rows.double() - weight_sets.weights.double(), stable=True)  # weights in (0, 1]
     rank = torch.arange(len(order), device=rows.device) - weight_sets.offsets[rows[order]]
@@ -139,7 +135,7 @@ def searched_pairs(weight_sets: WeightSets, means: torch.Tensor, views: Sequence
     by_view = pairs_by_view(pairs.view_ids, len(views))
     for v, ids in enumerate(progress(by_view, desc="point refinement: valid pairs", unit="view")):
         if len(ids):
-            corner, ok = window_corners(means[pairs.rows[ids]], views[v], radius)
+            corner, ok = valid_windows(means[pairs.rows[ids]], views[v], radius)
             pairs.corners[ids], valid[ids] = corner.to(rows.device), ok.to(rows.device)
     return pairs[valid]
 
@@ -169,8 +165,8 @@ class WindowCache:
     views, ``join``s them and the driver writes the result. ``seconds``: the time spent in ``collect``.
     """
 
-    def __init__(self, pairs: Pairs, means: torch.Tensor, views: Sequence[View], radius: int, dim: int) -> None:
-        self.pairs, self.means, self.views, self.radius, self.dim = pairs, means, views, radius, dim
+    def __init__(self, pairs: Pairs, views: Sequence[View], radius: int, dim: int) -> None:
+        self.pairs, self.views, self.radius, self.dim = pairs, views, radius, dim
         self.windows: torch.Tensor | None = None
         self.filled = False
         self.seconds = 0.0
@@ -252,7 +248,7 @@ def make_caches(
     (one empty cache where no pair is valid)."""
     pairs = searched_pairs(weight_sets, means, views, settings.views, settings.radius)
     bounds = chunk_bounds(pairs, WindowCache.pair_bytes(settings.radius, dim), settings.memory_mb) or [(0, 0)]
-    return [WindowCache(pairs[a:b], means, views, settings.radius, dim) for a, b in bounds]
+    return [WindowCache(pairs[a:b], views, settings.radius, dim) for a, b in bounds]
 
 
 def window_bilinear(windows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
@@ -442,15 +438,16 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, 
     keep = inliers[accept]
     xyz[targets] = new_point
     moved[targets] = True
-    _reregister(cache, cameras, targets, new_point, coefficients, sums)
+    _reregister(cache, cameras, targets, centres[accept], new_point, coefficients, sums)
     _retrack(weight_sets, cache.views, cameras, targets, new_point, pixels)
     chosen = pair_index[accept][keep]
     pixels[pairs.entries[chosen]] = observations[accept][keep]
 
 
-def _reregister(cache, cameras, targets, new_point, coefficients, sums) -> None:
-    """Replace, in ``sums``, each searched view's contribution to the moved points ``targets`` by the window's
-    descriptor at the refined projection (views whose window does not hold it keep theirs)."""
+def _reregister(cache, cameras, targets, old_point, new_point, coefficients, sums) -> None:
+    """Replace, in ``sums``, each searched view's contribution to the moved points ``targets`` (from
+    ``old_point`` to ``new_point``, both ``(T, 3)``) by the window's descriptor at the refined projection (views
+    whose window does not hold it keep theirs)."""
     pairs, r = cache.pairs, cache.radius
     side = 2 * r + 1
     slot = torch.full((len(sums),), -1, dtype=torch.long, device=sums.device)
@@ -460,9 +457,8 @@ def _reregister(cache, cameras, targets, new_point, coefficients, sums) -> None:
         return
     all_K, all_pose = cameras
     K, pose = all_K[pairs.view_ids[ids]], all_pose[pairs.view_ids[ids]]
-    means = cache.means[pairs.rows[ids]].double()
     base = (pairs.corners[ids] - r).double()
-    old = _project(means, K, pose)[0] - 0.5 - base
+    old = _project(old_point[slot[pairs.rows[ids]]], K, pose)[0] - 0.5 - base
     new = _project(new_point[slot[pairs.rows[ids]]], K, pose)[0] - 0.5 - base
     inside = ((new >= 0) & (new <= side - 1)).all(1)
     ids, old, new = ids[inside], old[inside], new[inside]

@@ -78,6 +78,18 @@ def project_points(xyz: np.ndarray, camera: QueryCamera, cam_from_world: np.ndar
     return np.asarray(pixels, dtype=np.float64).reshape(-1, 2), in_front
 
 
+def window_corners(pixels: torch.Tensor, width: int, height: int, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pixels (x, y) ``(N, 2)`` int64 whose area holds the COLMAP points ``pixels (N, 2)`` and whether the
+    window of radius ``radius`` around each lies inside a ``width`` x ``height`` image ``(N,)``; far-off or
+    non-finite points are clipped outside the image first, so that no cast overflows. The one window rule of the
+    query-side and the map-point refinement."""
+    clipped = torch.nan_to_num(pixels, nan=-1.0).clamp(-1, max(width, height) + 1)
+    corner = torch.floor(clipped).long()
+    inside = ((corner[:, 0] >= radius) & (corner[:, 0] < width - radius)
+              & (corner[:, 1] >= radius) & (corner[:, 1] < height - radius))
+    return corner, inside
+
+
 def _parabola_offset(left: torch.Tensor, centre: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
     """Sub-pixel offset in [-0.5, 0.5] of the maximum of the parabola through (-1, left), (0, centre), (1, right)."""
     curvature = (left - 2 * centre + right).clamp(max=-1e-6)
@@ -147,14 +159,8 @@ def refine_correspondences(
     if map_descriptors.shape != (len(xyz), dim):
         raise ValueError(f"map descriptors of shape {tuple(map_descriptors.shape)} for {len(xyz)} points of {dim}-D")
     pixels, in_front = project_points(xyz, camera, cam_from_world)
-    # The pixel whose area holds the projection; far-off or non-finite projections (points near the camera
-    # plane) are clipped outside the image first, so that no cast overflows.
-    finite = np.isfinite(pixels).all(axis=1)[:, None]
-    corner = np.floor(np.where(finite, np.clip(pixels, -1, max(width, height) + 1), -1)).astype(np.int64)
-    inside = np.nonzero(
-        (corner[:, 0] >= radius) & (corner[:, 0] < width - radius)
-        & (corner[:, 1] >= radius) & (corner[:, 1] < height - radius)
-    )[0]
+    corner, inside = window_corners(torch.from_numpy(pixels), width, height, radius)
+    corner, inside = corner.numpy(), torch.nonzero(inside)[:, 0].numpy()
     inside = inside[spread_points(corner[inside], max_points)]
     point_ids, corner = in_front[inside], corner[inside]
     corner_t = torch.from_numpy(corner).to(dense.device)

@@ -88,7 +88,7 @@ def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorS
     as ``registration.descriptor_sums`` does with a ``dense_fn``)."""
     device = resolve_device(job.device)
     extractor = get_extractor(job.extractor, device, job.precision)
-    cache = None if job.pairs is None else WindowCache(job.pairs, job.means, job.views, job.radius, extractor.dim)
+    cache = None if job.pairs is None else WindowCache(job.pairs, job.views, job.radius, extractor.dim)
     parts = []
     sums = descriptor_sums(
         job.weight_sets.to(device), extractor.describe, lambda view: load_image(view).to(device), job.views,
@@ -126,11 +126,10 @@ def register_descriptors_on(executor: Executor, weight_sets: WeightSets, views: 
 
 @dataclass(frozen=True)
 class WindowJob:
-    """Gather the windows of radius ``radius`` of ``pairs`` of points ``means (M, 3)`` in ``views`` (all on the
-    CPU), with the extractor named ``extractor``'s dense maps."""
+    """Gather the windows of radius ``radius`` of ``pairs`` in ``views`` (all on the CPU), with the extractor
+    named ``extractor``'s dense maps."""
 
     pairs: Pairs
-    means: torch.Tensor
     views: Sequence[View]
     radius: int
     extractor: str
@@ -142,7 +141,7 @@ def window_chunk(job: WindowJob, view_ids: Sequence[int]) -> WindowPart:
     """The windows of the job's pairs in the views ``view_ids`` (``WindowCache.gather``, ``join``), on the CPU."""
     device = resolve_device(job.device)
     extractor = get_extractor(job.extractor, device, job.precision)
-    cache = WindowCache(job.pairs, job.means, job.views, job.radius, extractor.dim)
+    cache = WindowCache(job.pairs, job.views, job.radius, extractor.dim)
     return cache.join([cache.gather(v, extractor.dense_descriptors(load_image(job.views[v]).to(device)))
                        for v in view_ids])
 
@@ -161,8 +160,8 @@ class WindowFiller:
         needed = cache.needed_views()
         chunks = [[needed[i] for i in chunk] for chunk in view_chunks(len(needed), self.executor.slots)]
         logger.info("%s: %d views in %d tasks", desc, len(needed), len(chunks))
-        job = WindowJob(cache.pairs.to("cpu"), cache.means.cpu(), list(cache.views), cache.radius, self.extractor,
-                        self.device, self.precision)
+        job = WindowJob(cache.pairs.to("cpu"), list(cache.views), cache.radius, self.extractor, self.device,
+                        self.precision)
         for part in self.executor.imap(window_chunk, chunks, job):
             cache.write(part)
 
