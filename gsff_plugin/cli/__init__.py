@@ -20,7 +20,7 @@ import sys
 
 from .. import __version__, logger
 from ..errors import GSFFError
-from .threads import apply_thread_policy
+from .threads import apply_thread_policy, stop_thread_policy
 
 SUBCOMMAND_MODULES = [
     "demo",
@@ -88,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         logger.error("interrupted")
         return EXIT_INTERRUPTED
+    finally:
+        stop_thread_policy()
 
 
 if __name__ == "__main__":
