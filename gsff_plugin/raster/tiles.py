@@ -48,10 +48,12 @@ def build_tile_lists(projected: Projected, opacities: torch.Tensor, width: int, 
     valid = torch.nonzero(projected.valid).squeeze(1)
     box_pairs, boxes = 0, []
     for rows in torch.split(valid, BOX_CHUNK):
-        rects = radius_tile_rects(projected.means2d[rows], projected.radii[rows].to(torch.float64), width, height)
+        means2d = projected.means2d.index_select(0, rows)
+        rects = radius_tile_rects(means2d, projected.radii.index_select(0, rows).to(torch.float64), width, height)
         box_pairs += int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum())
         # Inria's tile box (in blocks) cut to the blocks of the pixels where alpha >= 1/255 is possible.
-        support = _support_pixels(projected.means2d[rows], projected.conics[rows], opacities[rows], width, height)
+        support = _support_pixels(means2d, projected.conics.index_select(0, rows), opacities.index_select(0, rows),
+                                  width, height)
         low = torch.maximum(rects[:, :2] * (TILE // block), support[:, :2] // block)
         high = torch.minimum(rects[:, 2:] * (TILE // block), support[:, 2:] // block + 1)
         high = torch.minimum(high, torch.tensor([grid_x, grid_y], device=device))
@@ -59,7 +61,9 @@ def build_tile_lists(projected: Projected, opacities: torch.Tensor, width: int, 
     boxes = torch.cat(boxes) if boxes else torch.zeros(0, 4, dtype=torch.int32, device=device)
     counts = boxes[:, 2].to(torch.int64) * boxes[:, 3]
     keep = torch.nonzero(counts > 0).squeeze(1)
-    keep = keep[torch.sort(projected.depths[valid[keep]], stable=True).indices]
+    # Depths of valid Gaussians are finite and > 0, where float64 bits as int64 sort in the same order (a radix
+    # sort, twice as fast as comparing floats).
+    keep = keep[torch.sort(projected.depths[valid[keep]].view(torch.int64), stable=True).indices]
     blocks, rows = _expand_pairs(boxes[keep, :3], counts[keep], grid_x, budget)
     ids = valid[keep][rows]  # rows ascend: a cheap gather before the random one
     del rows
