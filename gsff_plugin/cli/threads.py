@@ -28,8 +28,8 @@ RESAMPLE_SECONDS = 2.0
 """Least time between two checks during a command (a check reads two small files)."""
 IDLE_SHARE = 0.5
 """A free share of cores rounds up to a thread from this share on."""
-USER, NICE, SYSTEM, IDLE, IOWAIT = range(5)
-"""Columns of a ``cpuN`` line of /proc/stat (then irq, softirq, steal)."""
+NICE, IDLE, IOWAIT = 1, 3, 4
+"""Columns of a ``cpuN`` line of /proc/stat (user, nice, system, idle, iowait, irq, softirq, steal)."""
 
 
 def _core_times(cores: set[int]) -> dict[int, tuple[int, int, int]]:
