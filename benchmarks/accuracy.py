@@ -39,7 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads, as the gsff command does (docs/RASTER.md)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: no thread policy here (docs/RASTER.md)
 
 import numpy as np
 from gsff_plugin.adapters import load_image, load_views, read_image

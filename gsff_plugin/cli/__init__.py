@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
-import os
 import sys
 
 from .. import __version__, logger
@@ -57,10 +56,6 @@ EXIT_INTERRUPTED = 130
 
 
 def main(argv: list[str] | None = None) -> int:
-    # OpenMP threads that spin while waiting make torch on a busy CPU several times slower (measured: one
-    # 1M-Gaussian view 20 s with spinning threads, 2.6 s passive). The command sets it for its own process before
-    # torch loads (the subcommands import it on use); a user's own setting wins. The library never sets it.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = None
     try:
