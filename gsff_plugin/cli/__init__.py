@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from .. import __version__, logger
@@ -50,12 +51,20 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+GOMP_SPINCOUNT = 100000
+"""Spins of an idle OpenMP thread before it sleeps, for the ``gsff`` process (``main``)."""
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
 """Exit codes: a user's mistake (also argparse's for bad arguments), and Ctrl-C (128 + SIGINT, as shells do)."""
 
 
 def main(argv: list[str] | None = None) -> int:
+    # How long an idle OpenMP thread spins before it sleeps (GNU OpenMP, torch's on Linux), set for this process
+    # before torch loads (the subcommands import it on use); a user's own setting wins, the library sets none.
+    # Measured on 2 cores (docs/RASTER.md): passive waiting makes the rasterizer's many small operations 1.7x
+    # slower, the default spin makes registration 1.4x slower; 100000 spins are as fast as the better of the two
+    # in both. Beside a busy core spinning threads are slow, which the thread policy avoids (cli.threads).
+    os.environ.setdefault("GOMP_SPINCOUNT", str(GOMP_SPINCOUNT))
     argv = sys.argv[1:] if argv is None else list(argv)
     args = None
     try:
