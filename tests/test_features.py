@@ -135,6 +135,59 @@ def test_dense_map_holds_the_descriptor_of_every_pixel_centre():
 
 
 @needs_snowmiku
+def test_disk_float32_is_kornias_network_on_an_odd_sized_image():
+    """The extractor's own forward (``_dense``: the U-Net run to its head, then the head) gives what kornia's
+    DISK gives with the same weights, to the bit, on an image whose sides are not multiples of 16."""
+    from kornia.feature.disk import DISK
+
+    from gsff_plugin.features.base import packaged_weights
+
+    reference = DISK(desc_dim=128)
+    reference.load_state_dict(torch.load(packaged_weights("disk-depth-save.pth"), map_location="cpu",
+                                         weights_only=True)["extractor"])
+    batch = load_image(PAIR[0])[None, :, :230, :310]
+    with torch.inference_mode():
+        heatmap, descriptors = reference.eval().heatmap_and_dense_descriptors(F.pad(batch, (0, 10, 0, 10)))
+    ours = get_extractor("disk", "cpu", "float32")._dense(batch)
+    assert torch.equal(ours[0], heatmap[..., :230, :310]) and torch.equal(ours[1], descriptors[..., :230, :310])
+
+
+@needs_snowmiku
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_disk_head_at_pixels_is_the_dense_head_up_to_the_image_border(precision):
+    """``_descriptors_at`` (the head at given pixels) equals the dense head's descriptor channels there, at the
+    corners of the padded map too (where the head's zero padding enters the window)."""
+    extractor = get_extractor("disk", "cpu", precision)
+    with torch.inference_mode():
+        features = extractor._head_input(extractor._batch(load_image(PAIR[0])[:, :230, :310]))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+            dense = extractor.head(features)[0, :extractor.dim].float()
+        height, width = features.shape[2:]
+        rows = torch.tensor([0, 0, height - 1, height - 1, 1, 117, 200])
+        columns = torch.tensor([0, width - 1, 0, width - 1, width - 2, 3, 155])
+        found = extractor._descriptors_at(features, rows, columns)
+    expected = dense[:, rows, columns].T
+    cosine = F.cosine_similarity(found, expected, dim=1)
+    assert float(cosine.min()) > (1 - 1e-6 if precision == "float32" else 0.999)
+    torch.testing.assert_close(found.norm(dim=1), expected.norm(dim=1), rtol=1e-4 if precision == "float32" else 2e-2,
+                               atol=0)
+
+
+@needs_snowmiku
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_disk_detect_without_the_dense_map_keeps_its_keypoints_and_descriptors(precision):
+    """``detect`` without ``with_dense`` (the head at the keypoints only) finds the keypoints of the dense run at
+    the same pixels, in the same order, with the same descriptors (to float rounding)."""
+    extractor = get_extractor("disk", "cpu", precision)
+    image = load_image(PAIR[0])[:, :230, :310]
+    dense, sparse = extractor.detect(image, 512, with_dense=True), extractor.detect(image, 512)
+    assert sparse.dense is None and len(sparse) == 512
+    assert torch.equal(sparse.points, dense.points) and torch.equal(sparse.scores, dense.scores)
+    cosine = (sparse.descriptors * dense.descriptors).sum(dim=1)
+    assert float(cosine.min()) > (1 - 1e-6 if precision == "float32" else 0.9999)
+
+
+@needs_snowmiku
 def test_disk_describe_interpolates_between_pixel_centres():
     """Halfway between two pixel centres DISK's descriptor is the normalised mean of the two centres' ones."""
     extractor = get_extractor("disk")

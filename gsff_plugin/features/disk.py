@@ -7,8 +7,13 @@ A descriptor at any point is the L2-normalised dense map sampled bilinearly ther
 Precision "bfloat16" runs the U-Net under bfloat16 autocast, channels last (oneDNN's AMX kernels), except its
 first convolution: that one sees the 8-bit image, which bfloat16's 8-bit mantissa cannot hold, and alone it
 brings the descriptor cosine to float32 below 0.99 at 10 % of the pixels (the other eight layers together: at
-none). That first layer is 0.5 % of the network's multiply-adds. The outputs are float32; tests/test_features.py
-checks them against float32 on real photos.
+none). That first layer is 0.5 % of the network's multiply-adds. The instance norms and upsampling run in
+bfloat16 channels last as well (``_adapt_to_bfloat16``). The outputs are float32; tests/test_features.py checks
+them against float32 on real photos.
+
+The last convolution (the head: 80 channels in, 128 descriptor channels and the heatmap out) is most of the
+network's work in float32. ``detect`` without the dense map runs it densely for the heatmap only, and at the
+keypoints for their descriptors: 3 times faster in float32, 1.7 in bfloat16 (docs/THROUGHPUT.md).
 """
 
 from __future__ import annotations
@@ -25,8 +30,15 @@ DETECTION_THRESHOLD = 0.0
 PAD_MULTIPLE = 16
 
 
-class _Float32(torch.nn.Module):
-    """Runs ``module`` in float32 inside a bfloat16 autocast region."""
+class _NormalisedFloat32(torch.nn.Module):
+    """The first convolution in float32 inside a bfloat16 autocast region, its output instance-normalised before
+    it is rounded to bfloat16 (rounded raw, its channels' large means would swamp their variation).
+
+    Both blocks that read that output normalise it per channel again (the second down block after an average
+    pool, the last up block after a concatenation), and an instance norm is unchanged by a per-channel affine
+    map of its input (but for its ``eps``), so the network computes the same function with every full-resolution
+    tensor after the first layer in bfloat16.
+    """
 
     def __init__(self, module: torch.nn.Module) -> None:
         super().__init__()
@@ -34,7 +46,31 @@ class _Float32(torch.nn.Module):
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         with torch.autocast(inputs.device.type, enabled=False):
-            return self.module(inputs.float())
+            return F.instance_norm(self.module(inputs.float())).to(torch.bfloat16)
+
+
+class _InstanceNorm(torch.nn.Module):
+    """``InstanceNorm2d`` without affine parameters, for a batch of one image: a batch norm with the image's own
+    statistics, in its input's arithmetic, on channels-last tensors as they are (under autocast the instance norm
+    copies them to channels-first float32 and back: 0.1 s per 640x480 image on 2 cores)."""
+
+    def __init__(self, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        if inputs.shape[0] != 1:
+            return F.instance_norm(inputs, eps=self.eps)
+        with torch.autocast(inputs.device.type, enabled=False):
+            return F.batch_norm(inputs, None, None, training=True, eps=self.eps)
+
+
+class _Upsample(torch.nn.Module):
+    """DISK's bilinear 2x upsampling in its input's arithmetic (autocast would run it in float32)."""
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(inputs.device.type, enabled=False):
+            return F.interpolate(inputs, scale_factor=2, mode="bilinear", align_corners=False)
 
 
 @register_extractor("disk")
@@ -54,23 +90,54 @@ class DiskExtractor(Extractor):
         self.model = DISK(desc_dim=self.dim)
         self.model.load_state_dict(state["extractor"])
         if self.precision == "bfloat16":
-            self.model.unet.path_down[0] = _Float32(self.model.unet.path_down[0])  # the first convolution
+            self._adapt_to_bfloat16(self.model.unet)
             self.model.to(memory_format=torch.channels_last)
         self.model.eval().to(self.device)
+        self.head = self.model.unet.path_up[-1].conv[-1]
+        """The last convolution: ``dim`` descriptor channels, then the heatmap's one."""
+
+    @staticmethod
+    def _adapt_to_bfloat16(unet: torch.nn.Module) -> None:
+        """Swap in the bfloat16 layers above: the first convolution normalised in float32, channels-last norms
+        and upsampling in bfloat16 (together 0.52 -> 0.40 s per 640x480 image on 2 cores, the same outputs up to
+        bfloat16's rounding)."""
+        unet.path_down[0] = _NormalisedFloat32(unet.path_down[0])
+        for block in unet.path_down[1:]:
+            block[1][0] = _InstanceNorm(block[1][0].eps)  # (downsample, conv)
+        for block in unet.path_up:
+            block.conv[0] = _InstanceNorm(block.conv[0].eps)
+            block.upsample = _Upsample()
+
+    def _head_input(self, batch: torch.Tensor) -> torch.Tensor:
+        """The last convolution's input ``(1, C, H', W')`` for ``batch (1, 3, H, W)``, padded to 16s inside
+        (``H' >= H``); in bfloat16 and channels last under bfloat16. The U-Net's forward but for its head."""
+        height, width = batch.shape[-2:]
+        padded = F.pad(batch, (0, -width % PAD_MULTIPLE, 0, -height % PAD_MULTIPLE))
+        unet = self.model.unet
+        *inner, last = unet.path_up
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            if self.precision == "bfloat16":
+                padded = padded.contiguous(memory_format=torch.channels_last)
+            levels = [padded]
+            for block in unet.path_down:
+                levels.append(block(levels[-1]))
+            skips = levels[-2::-1]
+            features = levels[-1]
+            for block, skip in zip(inner, skips[:len(inner)], strict=True):
+                features = block(features, skip)
+            features = torch.cat([last.upsample(features), skips[len(inner)]], dim=1)
+            for layer in list(last.conv)[:-1]:  # its norm and gate: the head is its last layer
+                features = layer(features)
+        return features
 
     def _dense(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Heatmap ``(1, 1, H, W)`` and raw descriptors ``(1, D, H, W)`` float32, padded to 16s inside (channels
-        last in memory under bfloat16)."""
+        """Heatmap ``(1, 1, H, W)`` and raw descriptors ``(1, D, H, W)`` float32 of ``batch (1, 3, H, W)``
+        (channels last in memory under bfloat16)."""
         height, width = batch.shape[-2:]
-        pad_h, pad_w = -height % PAD_MULTIPLE, -width % PAD_MULTIPLE
-        padded = F.pad(batch, (0, pad_w, 0, pad_h))
-        if self.precision == "bfloat16":
-            with torch.autocast(self.device.type, dtype=torch.bfloat16):
-                outputs = self.model.heatmap_and_dense_descriptors(padded.contiguous(memory_format=torch.channels_last))
-            heatmap, descriptors = (output.float() for output in outputs)
-        else:
-            heatmap, descriptors = self.model.heatmap_and_dense_descriptors(padded)
-        return heatmap[..., :height, :width], descriptors[..., :height, :width]
+        features = self._head_input(batch)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            outputs = self.head(features)[..., :height, :width].float()
+        return outputs[:, self.dim:], outputs[:, :self.dim]
 
     def dense_descriptors(self, image: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
@@ -80,17 +147,50 @@ class DiskExtractor(Extractor):
         return sample_dense(self.dense_descriptors(image), points)
 
     def detect(self, image: torch.Tensor, num_keypoints: int = 2048, with_dense: bool = False) -> Keypoints:
+        """Without ``with_dense`` the head runs densely for the heatmap only and at the keypoints for their
+        descriptors (``_descriptors_at``): the same numbers, without the head's 128 descriptor channels at every
+        pixel."""
         from kornia.feature.disk.detector import heatmap_to_keypoints
 
         batch = self._batch(image)
+        height, width = batch.shape[-2:]
+        count = self._count(num_keypoints)
         with torch.inference_mode():
-            heatmap, descriptors = self._dense(batch)
-            count = self._count(num_keypoints)
+            if with_dense:
+                heatmap, descriptors = self._dense(batch)
+            else:
+                features = self._head_input(batch)
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+                    heatmap = F.conv2d(features, self.head.weight[self.dim:], self.head.bias[self.dim:],
+                                       padding=self.head.kernel_size[0] // 2)
+                heatmap = heatmap[..., :height, :width].float()
             keypoints = heatmap_to_keypoints(
                 heatmap, n=count, window_size=NMS_WINDOW, score_threshold=DETECTION_THRESHOLD
             )[0]
-            features = keypoints.merge_with_descriptors(descriptors[0])
-            # Channels last costs about 150 ms at 640x480 on 2 cores in float32 (none in bfloat16, whose map
-            # is channels last already): only when asked for.
-            dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous() if with_dense else None
-        return sort_by_score(features.keypoints + 0.5, features.descriptors, features.detection_scores, dense)
+            columns, rows = keypoints.xys.T
+            if with_dense:
+                found = descriptors[0][:, rows, columns].T
+                # Channels last costs about 150 ms at 640x480 on 2 cores in float32 (none in bfloat16, whose map
+                # is channels last already): only when asked for.
+                dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous()
+            else:
+                found, dense = self._descriptors_at(features, rows, columns), None
+        points = keypoints.xys.float() + 0.5
+        return sort_by_score(points, F.normalize(found.float(), dim=1), keypoints.detection_logp.float(), dense)
+
+    def _descriptors_at(self, features: torch.Tensor, rows: torch.Tensor, columns: torch.Tensor) -> torch.Tensor:
+        """The head's raw descriptor channels ``(K, D)`` float32 at the pixels ``(rows, columns) (K,)``: each
+        pixel's ``k x k`` window of the head's input ``features (1, C, H', W')`` (zero outside, as the head's
+        padding) times the head's weights, in the head's arithmetic."""
+        side = self.head.kernel_size[0]
+        offsets = torch.arange(side, device=features.device) - side // 2
+        window_rows = rows[:, None, None] + offsets[None, :, None]  # (K, k, 1)
+        window_columns = columns[:, None, None] + offsets[None, None, :]  # (K, 1, k)
+        inside = ((window_rows >= 0) & (window_rows < features.shape[2])
+                  & (window_columns >= 0) & (window_columns < features.shape[3]))
+        pixels = features[0].permute(1, 2, 0)  # (H', W', C): rows of channels, channels last
+        windows = pixels[window_rows.clamp(0, features.shape[2] - 1), window_columns.clamp(0, features.shape[3] - 1)]
+        windows = windows * inside[..., None]  # (K, k, k, C)
+        weights = self.head.weight[:self.dim].permute(0, 2, 3, 1).reshape(self.dim, -1)  # (D, k k C)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+            return torch.addmm(self.head.bias[:self.dim], windows.reshape(len(rows), -1), weights.T).float()
