@@ -134,10 +134,24 @@ def test_dense_map_holds_the_descriptor_of_every_pixel_centre():
     assert aliked.detect(image, num_keypoints=64, with_dense=True).dense is None
 
 
+class _Float32Layer(torch.nn.Module):
+    """A layer run in float32 inside an autocast region (the test's own, for the reference network)."""
+
+    def __init__(self, layer: torch.nn.Module) -> None:
+        super().__init__()
+        self.layer = layer
+
+    def forward(self, inputs):
+        with torch.autocast("cpu", enabled=False):
+            return self.layer(inputs.float())
+
+
 @needs_snowmiku
-def test_disk_float32_is_kornias_network_on_an_odd_sized_image():
-    """The extractor's own forward (``_dense``: the U-Net run to its head, then the head) gives what kornia's
-    DISK gives with the same weights, to the bit, on an image whose sides are not multiples of 16."""
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_disk_dense_map_is_kornias_network_on_an_odd_sized_image(precision):
+    """The extractor's own forward of the dense map (``_dense``: the U-Net run to its head, then the head) gives
+    what kornia's DISK gives with the same weights, to the bit, on an image whose sides are not multiples of
+    16; in bfloat16, kornia's network under autocast, channels last, with its first convolution in float32."""
     from kornia.feature.disk import DISK
 
     from gsff_plugin.features.base import packaged_weights
@@ -145,11 +159,20 @@ def test_disk_float32_is_kornias_network_on_an_odd_sized_image():
     reference = DISK(desc_dim=128)
     reference.load_state_dict(torch.load(packaged_weights("disk-depth-save.pth"), map_location="cpu",
                                          weights_only=True)["extractor"])
+    reference.eval()
     batch = load_image(PAIR[0])[None, :, :230, :310]
+    padded = F.pad(batch, (0, 10, 0, 10))
+    bfloat16 = precision == "bfloat16"
+    if bfloat16:
+        reference.unet.path_down[0] = _Float32Layer(reference.unet.path_down[0])
+        reference.to(memory_format=torch.channels_last)
+        padded = padded.contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bfloat16):
+        heatmap, descriptors = reference.heatmap_and_dense_descriptors(padded)
     with torch.inference_mode():
-        heatmap, descriptors = reference.eval().heatmap_and_dense_descriptors(F.pad(batch, (0, 10, 0, 10)))
-    ours = get_extractor("disk", "cpu", "float32")._dense(batch)
-    assert torch.equal(ours[0], heatmap[..., :230, :310]) and torch.equal(ours[1], descriptors[..., :230, :310])
+        ours = get_extractor("disk", "cpu", precision)._dense(batch)
+    assert torch.equal(ours[0], heatmap[..., :230, :310].float())
+    assert torch.equal(ours[1], descriptors[..., :230, :310].float())
 
 
 @needs_snowmiku
@@ -159,7 +182,8 @@ def test_disk_head_at_pixels_is_the_dense_head_up_to_the_image_border(precision)
     corners of the padded map too (where the head's zero padding enters the window)."""
     extractor = get_extractor("disk", "cpu", precision)
     with torch.inference_mode():
-        features = extractor._head_input(extractor._batch(load_image(PAIR[0])[:, :230, :310]))
+        features = extractor._head_input(extractor._batch(load_image(PAIR[0])[:, :230, :310]),
+                                         extractor.sparse_unet)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
             dense = extractor.head(features)[0, :extractor.dim].float()
         height, width = features.shape[2:]
@@ -174,17 +198,17 @@ def test_disk_head_at_pixels_is_the_dense_head_up_to_the_image_border(precision)
 
 
 @needs_snowmiku
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_disk_detect_without_the_dense_map_keeps_its_keypoints_and_descriptors(precision):
+def test_disk_detect_without_the_dense_map_keeps_its_keypoints_and_descriptors():
     """``detect`` without ``with_dense`` (the head at the keypoints only) finds the keypoints of the dense run at
-    the same pixels, in the same order, with the same descriptors (to float rounding)."""
-    extractor = get_extractor("disk", "cpu", precision)
+    the same pixels, in the same order, with the same scores and descriptors (to float rounding), in float32.
+    (In bfloat16 the two paths run different layers: ``test_bfloat16_disk_keeps_...`` checks both.)"""
+    extractor = get_extractor("disk", "cpu", "float32")
     image = load_image(PAIR[0])[:, :230, :310]
     dense, sparse = extractor.detect(image, 512, with_dense=True), extractor.detect(image, 512)
     assert sparse.dense is None and len(sparse) == 512
     assert torch.equal(sparse.points, dense.points) and torch.equal(sparse.scores, dense.scores)
     cosine = (sparse.descriptors * dense.descriptors).sum(dim=1)
-    assert float(cosine.min()) > (1 - 1e-6 if precision == "float32" else 0.9999)
+    assert float(cosine.min()) > 1 - 1e-6
 
 
 @needs_snowmiku
@@ -290,14 +314,20 @@ keypoints, on these photos; the rest are near-ties of the heatmap's NMS)."""
 @pytest.mark.parametrize("photo", BFLOAT16_PHOTOS, ids=lambda path: path.name)
 def test_bfloat16_disk_keeps_the_descriptors_and_keypoints_of_float32(photo):
     """bfloat16 DISK against float32 DISK on real photos: the dense descriptor's cosine is above 0.99 at 99 % of
-    the pixels (with the first convolution in bfloat16 too, only about 90 % are) and ``KEYPOINTS_KEPT`` of the
-    keypoints are at the same pixels."""
+    the pixels (with the first convolution in bfloat16 too, only about 90 % are); with and without the dense map
+    (the keypoints' own layers), ``KEYPOINTS_KEPT`` of the keypoints are at the same pixels, their descriptors'
+    cosine above 0.99 at 99 % of them."""
     image = load_image(photo)
     reference = get_extractor("disk", "cpu", "float32").detect(image, num_keypoints=1024, with_dense=True)
     fast = get_extractor("disk", "cpu", "bfloat16").detect(image, num_keypoints=1024, with_dense=True)
     assert fast.dense.dtype == torch.float32 and fast.dense.is_contiguous()
     cosine = (fast.dense * reference.dense).sum(dim=-1)
     assert float((cosine > 0.99).float().mean()) >= 0.99
-    found = {tuple(point) for point in fast.points.tolist()}
-    kept = sum(tuple(point) in found for point in reference.points.tolist()) / len(reference)
-    assert kept >= KEYPOINTS_KEPT
+    reference_at = {tuple(point): row for row, point in enumerate(reference.points.tolist())}
+    for found in (fast, get_extractor("disk", "cpu", "bfloat16").detect(image, num_keypoints=1024)):
+        shared = [(row, reference_at[tuple(point)]) for row, point in enumerate(found.points.tolist())
+                  if tuple(point) in reference_at]
+        assert len(shared) / len(reference) >= KEYPOINTS_KEPT
+        rows, reference_rows = torch.tensor(shared).T
+        cosine = (found.descriptors[rows] * reference.descriptors[reference_rows]).sum(dim=1)
+        assert float((cosine > 0.99).float().mean()) >= 0.99

@@ -7,16 +7,19 @@ A descriptor at any point is the L2-normalised dense map sampled bilinearly ther
 Precision "bfloat16" runs the U-Net under bfloat16 autocast, channels last (oneDNN's AMX kernels), except its
 first convolution: that one sees the 8-bit image, which bfloat16's 8-bit mantissa cannot hold, and alone it
 brings the descriptor cosine to float32 below 0.99 at 10 % of the pixels (the other eight layers together: at
-none). That first layer is 0.5 % of the network's multiply-adds. The instance norms and upsampling run in
-bfloat16 channels last as well (``_adapt_to_bfloat16``). The outputs are float32; tests/test_features.py checks
-them against float32 on real photos.
+none). That first layer is 0.5 % of the network's multiply-adds. The outputs are float32; tests/test_features.py
+checks them against float32 on real photos.
 
-The last convolution (the head: 80 channels in, 128 descriptor channels and the heatmap out) is most of the
-network's work in float32. ``detect`` without the dense map runs it densely for the heatmap only, and at the
-keypoints for their descriptors: 3 times faster in float32, 1.7 in bfloat16 (docs/THROUGHPUT.md).
+``detect`` without the dense map (the fast and sparse presets) runs the last convolution (the head: 80
+channels in, 128 descriptor channels and the heatmap out, most of float32's work) densely for the heatmap only
+and at the keypoints for their descriptors, and in bfloat16 a copy of the U-Net whose norms and upsampling stay
+in bfloat16 (``_adapt_to_bfloat16``): extraction 2.3 times faster in float32 and 2.1 in bfloat16
+(docs/THROUGHPUT.md). The dense map is kornia's network as it is (its first convolution in float32).
 """
 
 from __future__ import annotations
+
+import copy
 
 import torch
 import torch.nn.functional as F
@@ -28,6 +31,18 @@ WEIGHTS = "disk-depth-save.pth"
 NMS_WINDOW = 5
 DETECTION_THRESHOLD = 0.0
 PAD_MULTIPLE = 16
+
+
+class _Float32(torch.nn.Module):
+    """Runs ``module`` in float32 inside a bfloat16 autocast region (its output float32)."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(inputs.device.type, enabled=False):
+            return self.module(inputs.float())
 
 
 class _NormalisedFloat32(torch.nn.Module):
@@ -89,31 +104,45 @@ class DiskExtractor(Extractor):
         state = torch.load(packaged_weights(WEIGHTS), map_location="cpu", weights_only=True)
         self.model = DISK(desc_dim=self.dim)
         self.model.load_state_dict(state["extractor"])
+        self.sparse_unet = self.model.unet
+        """The U-Net of ``detect`` without the dense map: under bfloat16 a copy with ``_adapt_to_bfloat16``'s
+        layers."""
         if self.precision == "bfloat16":
-            self._adapt_to_bfloat16(self.model.unet)
+            self.sparse_unet = self._adapt_to_bfloat16(copy.deepcopy(self.model.unet))
+            self.model.unet.path_down[0] = _Float32(self.model.unet.path_down[0])  # the first convolution
             self.model.to(memory_format=torch.channels_last)
+            self.sparse_unet.to(memory_format=torch.channels_last)
         self.model.eval().to(self.device)
+        self.sparse_unet.eval().to(self.device)
         self.head = self.model.unet.path_up[-1].conv[-1]
-        """The last convolution: ``dim`` descriptor channels, then the heatmap's one."""
+        """The last convolution: ``dim`` descriptor channels, then the heatmap's one (shared by both U-Nets)."""
 
     @staticmethod
-    def _adapt_to_bfloat16(unet: torch.nn.Module) -> None:
-        """Swap in the bfloat16 layers above: the first convolution normalised in float32, channels-last norms
-        and upsampling in bfloat16 (together 0.52 -> 0.40 s per 640x480 image on 2 cores, the same outputs up to
-        bfloat16's rounding)."""
+    def _adapt_to_bfloat16(unet: torch.nn.Module) -> torch.nn.Module:
+        """``unet`` with the bfloat16 layers above, in place: the first convolution normalised in float32,
+        channels-last norms and upsampling in bfloat16.
+
+        Only for the keypoints of ``detect`` without the dense map (the fast and sparse presets, the SfM map's
+        keypoints): with the head at the keypoints, extraction 0.50 to 0.62 -> 0.25 to 0.28 s per 640x480
+        image on 2 cores. The dense map
+        keeps the stock layers: it feeds the sub-pixel searches of the point refinement and of the localizer's
+        refinement, and with these layers a build on ray workers moved 10.8 % of the demo map's refined points
+        by up to 0.03 units from the single-process build's (3.5e-7 with the stock layers; docs/THROUGHPUT.md).
+        """
         unet.path_down[0] = _NormalisedFloat32(unet.path_down[0])
         for block in unet.path_down[1:]:
             block[1][0] = _InstanceNorm(block[1][0].eps)  # (downsample, conv)
         for block in unet.path_up:
             block.conv[0] = _InstanceNorm(block.conv[0].eps)
             block.upsample = _Upsample()
+        return unet
 
-    def _head_input(self, batch: torch.Tensor) -> torch.Tensor:
+    def _head_input(self, batch: torch.Tensor, unet: torch.nn.Module) -> torch.Tensor:
         """The last convolution's input ``(1, C, H', W')`` for ``batch (1, 3, H, W)``, padded to 16s inside
-        (``H' >= H``); in bfloat16 and channels last under bfloat16. The U-Net's forward but for its head."""
+        (``H' >= H``), by ``unet`` (``model.unet`` or ``sparse_unet``; channels last under bfloat16): the
+        U-Net's forward but for its head."""
         height, width = batch.shape[-2:]
         padded = F.pad(batch, (0, -width % PAD_MULTIPLE, 0, -height % PAD_MULTIPLE))
-        unet = self.model.unet
         *inner, last = unet.path_up
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
             if self.precision == "bfloat16":
@@ -134,7 +163,7 @@ class DiskExtractor(Extractor):
         """Heatmap ``(1, 1, H, W)`` and raw descriptors ``(1, D, H, W)`` float32 of ``batch (1, 3, H, W)``
         (channels last in memory under bfloat16)."""
         height, width = batch.shape[-2:]
-        features = self._head_input(batch)
+        features = self._head_input(batch, self.model.unet)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
             outputs = self.head(features)[..., :height, :width].float()
         return outputs[:, self.dim:], outputs[:, :self.dim]
@@ -159,7 +188,7 @@ class DiskExtractor(Extractor):
             if with_dense:
                 heatmap, descriptors = self._dense(batch)
             else:
-                features = self._head_input(batch)
+                features = self._head_input(batch, self.sparse_unet)
                 with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
                     heatmap = F.conv2d(features, self.head.weight[self.dim:], self.head.bias[self.dim:],
                                        padding=self.head.kernel_size[0] // 2)
