@@ -45,7 +45,7 @@ class _Float32(torch.nn.Module):
             return self.module(inputs.float())
 
 
-class _NormalisedFloat32(torch.nn.Module):
+class _NormalisedFloat32(_Float32):
     """The first convolution in float32 inside a bfloat16 autocast region, its output instance-normalised before
     it is rounded to bfloat16 (rounded raw, its channels' large means would swamp their variation).
 
@@ -55,13 +55,10 @@ class _NormalisedFloat32(torch.nn.Module):
     tensor after the first layer in bfloat16.
     """
 
-    def __init__(self, module: torch.nn.Module) -> None:
-        super().__init__()
-        self.module = module
-
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
+        outputs = super().forward(inputs)
         with torch.autocast(inputs.device.type, enabled=False):
-            return F.instance_norm(self.module(inputs.float())).to(torch.bfloat16)
+            return F.instance_norm(outputs).to(torch.bfloat16)
 
 
 class _InstanceNorm(torch.nn.Module):
@@ -74,9 +71,9 @@ class _InstanceNorm(torch.nn.Module):
         self.eps = eps
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
-        if inputs.shape[0] != 1:
-            return F.instance_norm(inputs, eps=self.eps)
         with torch.autocast(inputs.device.type, enabled=False):
+            if inputs.shape[0] != 1:
+                return F.instance_norm(inputs, eps=self.eps)
             return F.batch_norm(inputs, None, None, training=True, eps=self.eps)
 
 
@@ -124,10 +121,10 @@ class DiskExtractor(Extractor):
 
         Only for the keypoints of ``detect`` without the dense map (the fast and sparse presets, the SfM map's
         keypoints): with the head at the keypoints, extraction 0.50 to 0.62 -> 0.25 to 0.28 s per 640x480
-        image on 2 cores. The dense map
-        keeps the stock layers: it feeds the sub-pixel searches of the point refinement and of the localizer's
-        refinement, and with these layers a build on ray workers moved 10.8 % of the demo map's refined points
-        by up to 0.03 units from the single-process build's (3.5e-7 with the stock layers; docs/THROUGHPUT.md).
+        image on 2 cores. The dense map keeps the stock layers: it feeds the sub-pixel searches of the point
+        refinement and of the localizer's refinement, and with these layers a build on ray workers moved 10.8 %
+        of the demo map's refined points by up to 0.03 units from the single-process build's (3.5e-7 with the
+        stock layers; docs/THROUGHPUT.md).
         """
         unet.path_down[0] = _NormalisedFloat32(unet.path_down[0])
         for block in unet.path_down[1:]:
@@ -137,6 +134,11 @@ class DiskExtractor(Extractor):
             block.upsample = _Upsample()
         return unet
 
+    def _autocast(self) -> torch.autocast:
+        """bfloat16 autocast on the extractor's device under precision "bfloat16", else a region that changes
+        nothing."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16")
+
     def _head_input(self, batch: torch.Tensor, unet: torch.nn.Module) -> torch.Tensor:
         """The last convolution's input ``(1, C, H', W')`` for ``batch (1, 3, H, W)``, padded to 16s inside
         (``H' >= H``), by ``unet`` (``model.unet`` or ``sparse_unet``; channels last under bfloat16): the
@@ -144,7 +146,7 @@ class DiskExtractor(Extractor):
         height, width = batch.shape[-2:]
         padded = F.pad(batch, (0, -width % PAD_MULTIPLE, 0, -height % PAD_MULTIPLE))
         *inner, last = unet.path_up
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+        with self._autocast():
             if self.precision == "bfloat16":
                 padded = padded.contiguous(memory_format=torch.channels_last)
             levels = [padded]
@@ -164,7 +166,7 @@ class DiskExtractor(Extractor):
         (channels last in memory under bfloat16)."""
         height, width = batch.shape[-2:]
         features = self._head_input(batch, self.model.unet)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+        with self._autocast():
             outputs = self.head(features)[..., :height, :width].float()
         return outputs[:, self.dim:], outputs[:, :self.dim]
 
@@ -189,7 +191,7 @@ class DiskExtractor(Extractor):
                 heatmap, descriptors = self._dense(batch)
             else:
                 features = self._head_input(batch, self.sparse_unet)
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+                with self._autocast():
                     heatmap = F.conv2d(features, self.head.weight[self.dim:], self.head.bias[self.dim:],
                                        padding=self.head.kernel_size[0] // 2)
                 heatmap = heatmap[..., :height, :width].float()
@@ -221,5 +223,5 @@ class DiskExtractor(Extractor):
         windows = pixels[window_rows.clamp(0, features.shape[2] - 1), window_columns.clamp(0, features.shape[3] - 1)]
         windows = windows * inside[..., None]  # (K, k, k, C)
         weights = self.head.weight[:self.dim].permute(0, 2, 3, 1).reshape(self.dim, -1)  # (D, k k C)
-        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bfloat16"):
+        with self._autocast():
             return torch.addmm(self.head.bias[:self.dim], windows.reshape(len(rows), -1), weights.T).float()
