@@ -101,8 +101,11 @@ class BuildConfig:
     refine_move_scale: float = field(default=3.0, metadata={
         "help": "point refinement: largest move, in units of the Gaussian's largest standard deviation"})
     refine_memory_mb: int = field(default=2048, metadata={
-        "help": "point refinement: memory budget of the cached descriptor windows, MB (more needs more passes "
-                "over the views)"})
+        "help": "point refinement: memory budget of the cached descriptor windows, MB (the windows beyond it go "
+                "to temporary files, --refine-spill-mb)"})
+    refine_spill_mb: int = field(default=16384, metadata={
+        "help": "point refinement: most MB of descriptor windows written to temporary files (TMPDIR, deleted after "
+                "the stage) instead of more passes of the extractor over the views; 0: never"})
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -118,7 +121,8 @@ class BuildConfig:
             )
         if not isinstance(self.allow_misaligned, bool):
             raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
-        check_integers(self, {"refine_views": 1, "refine_radius": 1, "refine_min_views": 2, "refine_memory_mb": 1})
+        check_integers(self, {"refine_views": 1, "refine_radius": 1, "refine_min_views": 2, "refine_memory_mb": 1,
+                              "refine_spill_mb": 0})
         if self.refine_points is not None and not isinstance(self.refine_points, bool):
             raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True, False or None (auto)")
         for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
@@ -165,6 +169,7 @@ class BuildConfig:
             views=self.refine_views, radius=self.refine_radius, min_score=self.refine_min_score,
             min_views=self.refine_min_views, max_residual=self.refine_max_residual,
             move_scale=self.refine_move_scale, memory_mb=self.refine_memory_mb,
+            spill_mb=self.refine_spill_mb,
         )
 
     def __str__(self) -> str:

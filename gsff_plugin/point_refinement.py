@@ -17,21 +17,25 @@ Memory: the windows of descriptors are cached in float16 while registration comp
 for the valid (point, searched view) pairs only: the point in front of the view and its whole window inside the
 image (``valid_windows``, the one rule), decided for every pair before any pass from the point's centre, the
 view's pose, intrinsics and size (``searched_pairs``); ``(2 radius + 1)^2 * D * 2`` bytes a pair (12.5 kB for
-radius 3, D 128). The valid pairs are cut, by point, into chunks of at most ``memory_mb``; the first chunk is
-filled during registration's pass (no extra network pass), each further chunk costs one more pass of the
-extractor over the views its points use. A map has at most ``anchors * children`` points whatever the size of the
-3DGS: for 3M Gaussians and 300 views, a SplitGS-Loc map of about 131k points x 8 views = at most 1.05M valid
-pairs = 13 GB of windows, so at most 7 passes at the default 2 GB (``views``, ``radius`` and ``memory_mb`` trade
-memory for passes); the peak memory is the budget plus one view's dense map and windows (and under 60 bytes a
-searched pair for the pairs' indices, ranks and corners). In the statistics, ``searched_pairs`` counts the valid
-pairs (the ones searched), ``found_pairs`` those whose peak was kept, ``passes_over_views`` the chunks
-(registration's pass included).
+radius 3, D 128). The valid pairs are cut, by point, into chunks of at most ``memory_mb``, refined one after the
+other. The first chunk is held in memory; each further chunk is written, during the same pass, to a temporary
+file (``spill_dir``, up to ``spill_mb`` in all and while the disk keeps ``SPILL_MARGIN_MB`` free) and read back
+when its turn comes, so registration's pass is the only pass of the extractor. A chunk that is not written to
+disk costs one more pass of the extractor over the views its points use. A map has at most ``anchors *
+children`` points whatever the size of the 3DGS: for 3M Gaussians and 300 views, a SplitGS-Loc map of about 131k
+points x 8 views = at most 1.05M valid pairs = 13 GB of windows: 2 GB in memory and 11 GB of temporary files at
+the defaults, one pass (``views``, ``radius``, ``memory_mb`` and ``spill_mb`` trade memory and disk for passes);
+the peak memory is the budget plus one view's dense map and windows (and under 60 bytes a searched pair for the
+pairs' indices, ranks and corners). In the statistics, ``searched_pairs`` counts the valid pairs (the ones
+searched), ``found_pairs`` those whose peak was kept, ``window_chunks`` the chunks, ``spilled_mb`` what went to
+disk, ``passes_over_views`` the extractor's passes (registration's included).
 
 Distributed (``--workers`` / ``--ray-address``, ``pipelines.mapreduce``): a task of registration also gathers the
 first chunk's windows of the pairs whose view is in its chunk of views (``WindowCache.gather``, ``join``) and
 returns them; the driver writes them into the cache (``WindowCache.write``) and refines there. A further chunk's
-pass runs as tasks over chunks of its views the same way. A task holds its chunk of views' windows, at most the
-budget; the driver the budget, as in one process, where ``collect`` gathers and writes one view at a time.
+pass runs as tasks over chunks of its views the same way (no chunk goes to disk there). A task holds its chunk of
+views' windows, at most the budget; the driver the budget, as in one process, where ``collect`` gathers and writes
+one view at a time.
 
 Conventions: COLMAP pixels (centre of pixel (x, y) at (x + 0.5, y + 0.5)); world-to-camera poses; undistorted
 pinhole views (``views.View``); distances in the units of the map.
@@ -39,9 +43,11 @@ pinhole views (``views.View``); distances in the units of the map.
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -57,6 +63,8 @@ from .views import View, project_to_view
 CHUNK_POINTS = 4096
 """Points whose windows are gathered or scored at once: ``CHUNK_POINTS * (2 radius + 1)^2 * D`` floats."""
 
+SPILL_MARGIN_MB = 1024
+"""Disk space the temporary window files leave free (``make_caches``)."""
 GAUSS_NEWTON_STEPS = 5
 """Gauss-Newton iterations of each triangulation solve (they converge in 2 to 3 from the rays' solution)."""
 
@@ -72,6 +80,7 @@ class RefineSettings:
     max_residual: float = 1.0
     move_scale: float = 3.0
     memory_mb: int = 2048
+    spill_mb: int = 16384
 
 
 @dataclass(frozen=True)
@@ -162,11 +171,13 @@ class WindowCache:
     ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``): it
     ``gather``s them into a ``WindowPart`` and ``write``s that in (the windows, one row per pair, are allocated on
     the first part, ``release`` frees them); a worker of a distributed build gathers the parts of its chunk of
-    views, ``join``s them and the driver writes the result. ``seconds``: the time spent in ``collect``.
+    views, ``join``s them and the driver writes the result. With ``spill`` (a file path) ``write`` puts the rows
+    in that file instead of memory, ``load`` reads them in and ``release`` deletes it. ``seconds``: the time
+    spent in ``collect``.
     """
 
-    def __init__(self, pairs: Pairs, views: Sequence[View], radius: int, dim: int) -> None:
-        self.pairs, self.views, self.radius, self.dim = pairs, views, radius, dim
+    def __init__(self, pairs: Pairs, views: Sequence[View], radius: int, dim: int, spill: Path | None = None) -> None:
+        self.pairs, self.views, self.radius, self.dim, self.spill = pairs, views, radius, dim, spill
         self.windows: torch.Tensor | None = None
         self.filled = False
         self.seconds = 0.0
@@ -177,15 +188,29 @@ class WindowCache:
         """Bytes one (point, view) pair's window takes."""
         return (2 * radius + 1) ** 2 * dim * 2
 
+    def size_bytes(self) -> int:
+        """Bytes of all the cache's windows."""
+        return len(self.pairs.rows) * self.pair_bytes(self.radius, self.dim)
+
+    def load(self) -> None:
+        """Read a spilled cache's windows into memory (nothing to do for one held in memory)."""
+        if self.spill is None or self.windows is not None or not self.spill.exists():
+            return
+        rows = np.fromfile(self.spill, dtype=np.float16).reshape(len(self.pairs.rows), -1, self.dim)
+        self.windows = torch.from_numpy(rows).to(self.pairs.rows.device)
+
     def release(self) -> None:
         self.windows = None
+        if self.spill is not None:
+            self.spill.unlink(missing_ok=True)
 
     def needed_views(self) -> list[int]:
         return [v for v, ids in enumerate(self.by_view) if len(ids)]
 
-    def collect(self, view_index: int, dense: torch.Tensor) -> None:
+    def collect(self, view_index: int, dense: torch.Tensor, flat: torch.Tensor | None = None) -> None:
+        """``gather`` and ``write`` the pairs of one view; ``flat``: ``channels_last(dense)`` if made already."""
         clock = time.perf_counter()
-        self.write(self.gather(view_index, dense))
+        self.write(self.gather(view_index, dense, flat))
         self.seconds += time.perf_counter() - clock
 
     def fill(self, dense_for_view: Callable[[int], torch.Tensor], desc: str) -> None:
@@ -193,9 +218,9 @@ class WindowCache:
         for v in progress(self.needed_views(), desc=desc, unit="view"):
             self.collect(v, dense_for_view(v))
 
-    def gather(self, view_index: int, dense: torch.Tensor) -> WindowPart:
+    def gather(self, view_index: int, dense: torch.Tensor, flat: torch.Tensor | None = None) -> WindowPart:
         """The windows of the pairs of view ``view_index`` in its dense map ``dense (D, H, W)`` (the view's size),
-        on the pairs' device (nothing is written)."""
+        on the pairs' device (nothing is written); ``flat``: ``channels_last(dense)`` if made already."""
         device = self.pairs.rows.device
         dim, height, width = dense.shape
         view = self.views[view_index]
@@ -210,10 +235,7 @@ class WindowCache:
         windows = torch.empty(len(ids), window.numel(), self.dim, dtype=torch.float16, device=device)
         if not len(ids):
             return WindowPart(ids, windows)
-        # one float16 channels-last copy of the map, then every window row is one contiguous descriptor
-        # (gathering the channels-first map's columns took 2.6 times as long at 7000 pairs of a 480x360 view)
-        flat = torch.empty(height * width, dim, dtype=torch.float16, device=dense.device)
-        flat.view(height, width, dim).copy_(dense.permute(1, 2, 0))
+        flat = channels_last(dense) if flat is None else flat
         for start in range(0, len(ids), CHUNK_POINTS):
             stop = start + CHUNK_POINTS
             centre = (corner[start:stop, 1] * width + corner[start:stop, 0]).to(dense.device)
@@ -230,9 +252,17 @@ class WindowCache:
         return WindowPart(torch.cat([p.ids.cpu() for p in parts]), torch.cat([p.windows.cpu() for p in parts]))
 
     def write(self, part: WindowPart) -> None:
-        """Write ``part`` (``gather``'s or ``join``'s) into the cache."""
+        """Write ``part`` (``gather``'s or ``join``'s) into the cache (into its file, if it spills)."""
         self.filled = True
         if not len(part.ids):
+            return
+        if self.spill is not None:
+            shape = (len(self.pairs.rows), *part.windows.shape[1:])
+            # Mapped for this part only: its pages leave the process's memory when the map is closed.
+            rows = np.memmap(self.spill, dtype=np.float16, mode="r+" if self.spill.exists() else "w+", shape=shape)
+            rows[part.ids.cpu().numpy()] = part.windows.cpu().numpy()
+            rows.flush()
+            del rows
             return
         device = self.pairs.rows.device
         if self.windows is None:
@@ -241,14 +271,46 @@ class WindowCache:
         self.windows[part.ids.to(device)] = part.windows.to(device)
 
 
+def channels_last(dense: torch.Tensor) -> torch.Tensor:
+    """``dense (D, H, W)`` as one float16 ``(H * W, D)`` copy: every window row is then one contiguous descriptor
+    (gathering the channels-first map's columns took 2.6 times as long at 7000 pairs of a 480x360 view)."""
+    dim, height, width = dense.shape
+    flat = torch.empty(height * width, dim, dtype=torch.float16, device=dense.device)
+    flat.view(height, width, dim).copy_(dense.permute(1, 2, 0))
+    return flat
+
+
 def make_caches(
-    weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], settings: RefineSettings, dim: int
+    weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], settings: RefineSettings, dim: int,
+    spill_dir: Path | None = None,
 ) -> list[WindowCache]:
     """One (unfilled, unallocated) cache per chunk of the valid searched pairs, each within ``settings.memory_mb``
-    (one empty cache where no pair is valid)."""
+    (one empty cache where no pair is valid). With ``spill_dir`` the caches after the first spill to files there,
+    in order, while they fit in ``settings.spill_mb`` and leave ``SPILL_MARGIN_MB`` of its disk free."""
     pairs = searched_pairs(weight_sets, means, views, settings.views, settings.radius)
     bounds = chunk_bounds(pairs, WindowCache.pair_bytes(settings.radius, dim), settings.memory_mb) or [(0, 0)]
-    return [WindowCache(pairs[a:b], views, settings.radius, dim) for a, b in bounds]
+    caches = [WindowCache(pairs[a:b], views, settings.radius, dim) for a, b in bounds]
+    if spill_dir is not None:
+        room = min(settings.spill_mb, shutil.disk_usage(spill_dir).free // 2**20 - SPILL_MARGIN_MB) * 2**20
+        for index, cache in enumerate(caches[1:], start=1):
+            room -= cache.size_bytes()
+            if room < 0:
+                break
+            cache.spill = Path(spill_dir) / f"windows-{index}.f16"
+    return caches
+
+
+def registration_hook(caches: Sequence[WindowCache]) -> Callable[[int, torch.Tensor], None]:
+    """The ``registration.DenseHook`` that fills, from registration's pass, the first cache and the spilling ones
+    (one channels-last copy of each dense map for all of them)."""
+    filled = [cache for index, cache in enumerate(caches) if index == 0 or cache.spill is not None]
+
+    def collect(view_index: int, dense: torch.Tensor) -> None:
+        flat = channels_last(dense) if any(len(cache.by_view[view_index]) for cache in filled) else None
+        for cache in filled:
+            cache.collect(view_index, dense, flat)
+
+    return collect
 
 
 def window_bilinear(windows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
@@ -350,9 +412,12 @@ def refine_points(
     moved = torch.zeros(len(means), dtype=torch.bool, device=means.device)
     record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
     cameras = _view_tensors(views, xyz.device)
+    passes, spilled = 1, sum(cache.size_bytes() for cache in caches if cache.spill is not None)
     for index, cache in enumerate(caches):
         if not cache.filled:
-            fill(cache, f"point refinement pass {index + 1}")
+            passes += 1
+            fill(cache, f"point refinement pass {passes} (window chunk {index + 1} of {len(caches)})")
+        cache.load()
         if cache.windows is not None:
             _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, xyz, sums, pixels, moved,
                           record)
@@ -360,7 +425,8 @@ def refine_points(
     displacement = (xyz - means.double()).norm(dim=1)[moved].cpu().numpy()
     before, after = (np.concatenate(record[k]) if record[k] else np.zeros(0) for k in ("before", "after"))
     stats = {
-        "points": len(means), "points_moved": int(moved.sum()), "passes_over_views": len(caches),
+        "points": len(means), "points_moved": int(moved.sum()), "window_chunks": len(caches),
+        "spilled_mb": round(spilled / 2**20, 1), "passes_over_views": passes,
         "searched_pairs": record["searched_pairs"], "found_pairs": record["found_pairs"],
         "displacement_median": float(np.median(displacement)) if len(displacement) else 0.0,
         "displacement_p90": float(np.percentile(displacement, 90)) if len(displacement) else 0.0,

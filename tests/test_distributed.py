@@ -157,10 +157,14 @@ views to move; 1482 of its 8023 points do."""
 @pytest.fixture(scope="module")
 def refined_references(tiny_scene_dir, tmp_path_factory):
     """Single-process refined maps of the tiny scene by ``refine_memory_mb``: 2048 (one window cache, filled during
-    registration) and 40 (3 caches of at most 3343 of its about 9100 valid pairs, 12.5 kB each: 2 further passes
-    over the views)."""
+    registration) and 40 (3 caches of at most 3343 of its about 9100 valid pairs, 12.5 kB each), with the further
+    caches in 2 more passes over the views (``refine_spill_mb`` 0, as a distributed build does) and, "spilled",
+    written to temporary files by registration's pass."""
     out = tmp_path_factory.mktemp("refined")
-    return {mb: build(tiny_scene_dir, out / str(mb), refine_memory_mb=mb, **REFINE) for mb in (2048, 40)}
+    references = {mb: build(tiny_scene_dir, out / str(mb), refine_memory_mb=mb, refine_spill_mb=0, **REFINE)
+                  for mb in (2048, 40)}
+    references["spilled"] = build(tiny_scene_dir, out / "spilled", refine_memory_mb=40, **REFINE)
+    return references
 
 
 def assert_same_refined(built, single, unrefined) -> None:
@@ -190,6 +194,18 @@ def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_
     assert single.stats["point_refinement"]["searched_pairs"] > 9000
     built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_memory_mb=memory_mb, **REFINE)
     assert_same_refined(built, single, tiny_reference)
+
+
+@pytest.mark.slow
+def test_window_chunks_written_to_disk_give_the_map_of_more_passes(refined_references):
+    spilled, passes = refined_references["spilled"], refined_references[40]
+    assert spilled.stats["point_refinement"]["passes_over_views"] == 1
+    assert spilled.stats["point_refinement"]["spilled_mb"] > 50
+    for key in ("points_moved", "window_chunks", "searched_pairs", "found_pairs", "displacement_median"):
+        assert spilled.stats["point_refinement"][key] == passes.stats["point_refinement"][key], key
+    np.testing.assert_array_equal(spilled.xyz, passes.xyz)
+    np.testing.assert_array_equal(spilled.descriptors, passes.descriptors)
+    np.testing.assert_array_equal(spilled.observations.pixels_xy, passes.observations.pixels_xy)
 
 
 @pytest.mark.slow

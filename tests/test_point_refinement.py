@@ -7,6 +7,8 @@ refinement must bring them back onto it.
 """
 
 import pickle
+import shutil
+import tempfile
 
 import numpy as np
 import pytest
@@ -20,7 +22,15 @@ from gsff_plugin.config import BuildConfig
 from gsff_plugin.features.base import Extractor, sample_dense
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.pipelines.build import build_map, map_from_selection
-from gsff_plugin.point_refinement import RefineSettings, chunk_bounds, make_caches, searched_pairs, triangulate
+from gsff_plugin.point_refinement import (
+    SPILL_MARGIN_MB,
+    RefineSettings,
+    WindowCache,
+    chunk_bounds,
+    make_caches,
+    searched_pairs,
+    triangulate,
+)
 from gsff_plugin.sampling import Selection
 from gsff_plugin.synthetic import make_scene
 from gsff_plugin.views import View, project_to_view
@@ -178,17 +188,44 @@ def test_points_with_few_views_or_a_small_extent_stay(scene):
         np.testing.assert_allclose(obs.pixels_xy[entry], np.floor(pixel[0].numpy()) + 0.5)
 
 
-def test_a_small_memory_budget_gives_the_same_points_in_more_passes(scene):
+def test_a_small_memory_budget_gives_the_same_points_from_disk_or_in_more_passes(scene, tmp_path, monkeypatch):
+    """Chunks beyond the memory budget go to temporary files filled by registration's pass (one pass of the
+    extractor), or, past ``refine_spill_mb``, cost a pass each; the refined map is the same every way, and no
+    temporary file is left behind."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     views, surface = scene
     lists = [list(range(6))] * len(surface)
     extents = torch.full((len(surface),), 0.1)
     one = build(views, surface, extents, lists, refine_radius=10)  # 42 kB a pair: 24 pairs = 4 points a MB
-    several = build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1)
-    assert one.stats["point_refinement"]["passes_over_views"] == 1
-    assert several.stats["point_refinement"]["passes_over_views"] == 8
-    assert several.stats["point_refinement"]["points_moved"] == one.stats["point_refinement"]["points_moved"] > 20
-    np.testing.assert_allclose(several.xyz, one.xyz, atol=1e-9)
-    np.testing.assert_allclose(several.descriptors, one.descriptors, atol=1e-6)
+    chunks = {spill_mb: build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1,
+                              refine_spill_mb=spill_mb) for spill_mb in (16384, 3, 0)}
+    stats = {key: built.stats["point_refinement"] for key, built in [("one", one), *chunks.items()]}
+    assert (stats["one"]["window_chunks"], stats["one"]["passes_over_views"], stats["one"]["spilled_mb"]) == (1, 1, 0)
+    chunk_mb = 4 * 6 * WindowCache.pair_bytes(10, DIM) / 2**20  # 4 points of 6 pairs; the 8th chunk has 2 points
+    # spill_mb 3: the first three further chunks fit, the other four cost a pass each.
+    for spill_mb, passes, spilled_mb in ((16384, 1, 6.5 * chunk_mb), (3, 5, 3 * chunk_mb), (0, 8, 0.0)):
+        assert stats[spill_mb]["window_chunks"] == 8
+        assert stats[spill_mb]["passes_over_views"] == passes
+        assert stats[spill_mb]["spilled_mb"] == pytest.approx(spilled_mb, abs=0.05)
+        assert stats[spill_mb]["points_moved"] == stats["one"]["points_moved"] > 20
+        np.testing.assert_array_equal(chunks[spill_mb].xyz, one.xyz)
+        np.testing.assert_array_equal(chunks[spill_mb].descriptors, one.descriptors)
+        np.testing.assert_array_equal(chunks[spill_mb].observations.pixels_xy, one.observations.pixels_xy)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_chunks_spill_only_while_the_disk_keeps_its_margin(scene, tmp_path, monkeypatch):
+    """Seven further chunks of 0.97 MB: as many spill, in order, as the free disk less the margin holds."""
+    views, surface = scene
+    selection = make_selection(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
+    settings = RefineSettings(radius=10, memory_mb=1)
+    chunk_bytes = 4 * 6 * WindowCache.pair_bytes(10, DIM)
+    for free_mb, spilled in ((10**6, 7), (SPILL_MARGIN_MB + 2, 2), (SPILL_MARGIN_MB, 0), (0, 0)):
+        usage = shutil._ntuple_diskusage(0, 0, free_mb * 2**20)
+        monkeypatch.setattr(shutil, "disk_usage", lambda path, usage=usage: usage)
+        caches = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM, tmp_path)
+        assert caches[0].spill is None and [c.size_bytes() for c in caches[:7]] == [chunk_bytes] * 7
+        assert [c.spill is not None for c in caches[1:]] == [True] * spilled + [False] * (len(caches) - 1 - spilled)
 
 
 def wide_grid(columns: int, rows: int, half_x: float, half_y: float) -> torch.Tensor:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -33,7 +34,7 @@ from ..features import Extractor, get_extractor
 from ..features.base import MIN_IMAGE_SIZE
 from ..gaussians import Gaussians
 from ..gsff_map import GSFFMap, Observations
-from ..point_refinement import RefineSettings, make_caches, refine_points
+from ..point_refinement import RefineSettings, make_caches, refine_points, registration_hook
 from ..registration import LoadImageFn, register_descriptors
 from ..sampling import Selection, select_map_gaussians
 from ..views import View
@@ -80,47 +81,49 @@ def map_from_selection(
         )
     sets = selection.weight_sets
     means = selection.gaussians.means
-    clock = time.perf_counter()
-    caches = make_caches(sets, means, views, refine, extractor.dim) if refine is not None else []
-    making = time.perf_counter() - clock
-    clock = time.perf_counter()
-    if executor is None:
-        descriptors = register_descriptors(
-            sets, extractor.describe, load_image, views, sample_at=sample_at, means=means,
-            dense_fn=extractor.dense_descriptors if caches else None, on_dense=caches[0].collect if caches else None,
-            normalized=not caches,
-        )
-
-        def fill(cache, desc: str) -> None:  # a further window cache's pass over its views, in this process
-            cache.fill(lambda v: extractor.dense_descriptors(load_image(views[v])), desc)
-
-    else:
-        descriptors = register_descriptors_on(
-            executor, sets, views, extractor.name, sample_at, means, device=worker_device,
-            precision=extractor.precision, cache=caches[0] if caches else None,
-        )
-        fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision)
-    registration_seconds = time.perf_counter() - clock
-    timings = {**selection.timings, "registration": registration_seconds}
-    stats = {}
-    observations = Observations.from_flat_pixels(
-        sets.offsets.cpu(), sets.view_ids.cpu(), sets.pixels.cpu(), sets.weights.cpu(), [v.width for v in views]
-    )
-    xyz = means.double()
-    if caches:
-        gathered = caches[0].seconds
+    with tempfile.TemporaryDirectory(prefix="gsff-windows-") as scratch:
         clock = time.perf_counter()
-        refined = refine_points(
-            sets, means, selection.gaussians.scales.amax(dim=1), descriptors,
-            torch.from_numpy(observations.pixels_xy).to(means.device), views, caches, fill, refine,
+        spill_dir = Path(scratch) if executor is None else None
+        caches = make_caches(sets, means, views, refine, extractor.dim, spill_dir) if refine is not None else []
+        making = time.perf_counter() - clock
+        clock = time.perf_counter()
+        if executor is None:
+            descriptors = register_descriptors(
+                sets, extractor.describe, load_image, views, sample_at=sample_at, means=means,
+                dense_fn=extractor.dense_descriptors if caches else None,
+                on_dense=registration_hook(caches) if caches else None, normalized=not caches,
+            )
+
+            def fill(cache, desc: str) -> None:  # a further window cache's pass over its views, in this process
+                cache.fill(lambda v: extractor.dense_descriptors(load_image(views[v])), desc)
+
+        else:
+            descriptors = register_descriptors_on(
+                executor, sets, views, extractor.name, sample_at, means, device=worker_device,
+                precision=extractor.precision, cache=caches[0] if caches else None,
+            )
+            fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision)
+        registration_seconds = time.perf_counter() - clock
+        timings = {**selection.timings, "registration": registration_seconds}
+        stats = {}
+        observations = Observations.from_flat_pixels(
+            sets.offsets.cpu(), sets.view_ids.cpu(), sets.pixels.cpu(), sets.weights.cpu(), [v.width for v in views]
         )
-        timings["registration"] = registration_seconds - gathered
-        timings["point_refinement"] = making + gathered + time.perf_counter() - clock
-        xyz, descriptors = refined.xyz, torch.nn.functional.normalize(refined.descriptor_sums, dim=1)
-        observations = Observations(observations.offsets, observations.view_ids, refined.pixels.cpu(),
-                                    observations.weights)
-        stats["point_refinement"] = refined.stats
-        logger.info("point refinement: %s", refined.stats)
+        xyz = means.double()
+        if caches:
+            gathered = sum(cache.seconds for cache in caches)
+            clock = time.perf_counter()
+            refined = refine_points(
+                sets, means, selection.gaussians.scales.amax(dim=1), descriptors,
+                torch.from_numpy(observations.pixels_xy).to(means.device), views, caches, fill, refine,
+            )
+            timings["registration"] = registration_seconds - gathered
+            timings["point_refinement"] = making + gathered + time.perf_counter() - clock
+            xyz, descriptors = refined.xyz, torch.nn.functional.normalize(refined.descriptor_sums, dim=1)
+            observations = Observations(observations.offsets, observations.view_ids, refined.pixels.cpu(),
+                                        observations.weights)
+            stats["point_refinement"] = refined.stats
+            logger.info("point refinement: %s", refined.stats)
     sets = sets.to("cpu")
     return GSFFMap(
         xyz=xyz,
