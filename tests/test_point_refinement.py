@@ -9,6 +9,7 @@ refinement must bring them back onto it.
 import pickle
 import shutil
 import tempfile
+import types
 
 import numpy as np
 import pytest
@@ -221,7 +222,7 @@ def test_chunks_spill_only_while_the_disk_keeps_its_margin(scene, tmp_path, monk
     settings = RefineSettings(radius=10, memory_mb=1)
     chunk_bytes = 4 * 6 * WindowCache.pair_bytes(10, DIM)
     for free_mb, spilled in ((10**6, 7), (SPILL_MARGIN_MB + 2, 2), (SPILL_MARGIN_MB, 0), (0, 0)):
-        usage = shutil._ntuple_diskusage(0, 0, free_mb * 2**20)
+        usage = types.SimpleNamespace(free=free_mb * 2**20)
         monkeypatch.setattr(shutil, "disk_usage", lambda path, usage=usage: usage)
         caches = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM, tmp_path)
         assert caches[0].spill is None and [c.size_bytes() for c in caches[:7]] == [chunk_bytes] * 7
