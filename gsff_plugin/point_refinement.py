@@ -196,8 +196,9 @@ class WindowCache:
         """Read a spilled cache's windows into memory (nothing to do for one held in memory)."""
         if self.spill is None or self.windows is not None or not self.spill.exists():
             return
-        rows = np.fromfile(self.spill, dtype=np.float16).reshape(len(self.pairs.rows), -1, self.dim)
-        self.windows = torch.from_numpy(rows).to(self.pairs.rows.device)
+        # Copied out of a map of the file: one read of the whole file was 40 times slower on a test machine.
+        rows = np.array(np.memmap(self.spill, dtype=np.float16, mode="r"))
+        self.windows = torch.from_numpy(rows.reshape(len(self.pairs.rows), -1, self.dim)).to(self.pairs.rows.device)
 
     def release(self) -> None:
         self.windows = None
@@ -261,8 +262,7 @@ class WindowCache:
             # Mapped for this part only: its pages leave the process's memory when the map is closed.
             rows = np.memmap(self.spill, dtype=np.float16, mode="r+" if self.spill.exists() else "w+", shape=shape)
             rows[part.ids.cpu().numpy()] = part.windows.cpu().numpy()
-            rows.flush()
-            del rows
+            del rows  # no flush: ``load`` reads the pages back from the page cache
             return
         device = self.pairs.rows.device
         if self.windows is None:
