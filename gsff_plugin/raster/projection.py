@@ -30,8 +30,9 @@ FOV_CLAMP = 1.3
 LOW_PASS = 0.3
 MAX_RADIUS = 2**31 - 1
 """Radii are clamped here (int32); a box that wide covers every tile of any image anyway."""
-PROJECTION_CHUNK = 1 << 15
-"""Gaussians projected per step (small float64 temporaries that stay in cache)."""
+PROJECTION_CHUNK = 1 << 16
+"""Gaussians projected per step: float64 temporaries of 0.5 MB; 2 to 8 % faster a 1M-Gaussian view than 1 << 15
+(whose vectors stay under torch's 32768-element grain for two threads), the same numbers."""
 
 
 @dataclass
