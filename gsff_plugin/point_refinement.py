@@ -43,6 +43,7 @@ pinhole views (``views.View``); distances in the units of the map.
 
 from __future__ import annotations
 
+import math
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -65,6 +66,8 @@ CHUNK_POINTS = 4096
 
 SPILL_MARGIN_MB = 1024
 """Disk space the temporary window files leave free (``make_caches``)."""
+READ_BLOCK = 64 << 20
+"""Bytes a temporary windows file is read in per call (``WindowCache.load``)."""
 GAUSS_NEWTON_STEPS = 5
 """Gauss-Newton iterations of each triangulation solve (they converge in 2 to 3 from the rays' solution)."""
 
@@ -192,13 +195,27 @@ class WindowCache:
         """Bytes of all the cache's windows."""
         return len(self.pairs.rows) * self.pair_bytes(self.radius, self.dim)
 
-    def load(self) -> None:
-        """Read a spilled cache's windows into memory (nothing to do for one held in memory)."""
+    def load(self, spare: torch.Tensor | None = None) -> None:
+        """Read a spilled cache's windows into memory (nothing to do for one held in memory): into the memory of
+        ``spare`` (a float16 CPU tensor, the first chunk's windows) where they fit and the pairs are on the CPU,
+        else into new memory."""
         if self.spill is None or self.windows is not None or not self.spill.exists():
             return
-        # Copied out of a map of the file: one read of the whole file was 40 times slower on a test machine.
-        rows = np.array(np.memmap(self.spill, dtype=np.float16, mode="r"))
-        self.windows = torch.from_numpy(rows.reshape(len(self.pairs.rows), -1, self.dim)).to(self.pairs.rows.device)
+        shape = (len(self.pairs.rows), (2 * self.radius + 1) ** 2, self.dim)
+        size = math.prod(shape)
+        device = self.pairs.rows.device
+        reuse = (spare is not None and device.type == spare.device.type == "cpu" and spare.dtype == torch.float16
+                 and spare.is_contiguous() and spare.numel() >= size)
+        windows = spare.view(-1)[:size].view(shape) if reuse else torch.empty(shape, dtype=torch.float16)
+        target = memoryview(windows.numpy()).cast("B")
+        with open(self.spill, "rb", buffering=0) as handle:
+            done = 0
+            while done < len(target):
+                got = handle.readinto(target[done : done + READ_BLOCK])
+                if not got:
+                    raise OSError(f"{self.spill}: the temporary windows file ends at {done} of {len(target)} bytes")
+                done += got
+        self.windows = windows.to(device)
 
     def release(self) -> None:
         self.windows = None
@@ -313,14 +330,14 @@ def registration_hook(caches: Sequence[WindowCache]) -> Callable[[int, torch.Ten
     return collect
 
 
-def window_bilinear(windows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-    """Descriptors ``(P, D)`` float32, L2-normalised: ``windows (P, S*S, D)`` sampled bilinearly at ``position
-    (P, 2)`` (x, y) in window pixels from the top-left entry, clamped to [0, S - 1]."""
+def window_bilinear(windows: torch.Tensor, rows: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    """Descriptors ``(P, D)`` float32, L2-normalised: the windows ``windows[rows]`` (``windows (W, S*S, D)``,
+    ``rows (P,)``) sampled bilinearly at ``position (P, 2)`` (x, y) in window pixels from the top-left entry,
+    clamped to [0, S - 1]; only the four pixels around each position are read."""
     side = int(round(windows.shape[1] ** 0.5))
     position = position.float().clamp(0, side - 1)
     low = position.floor().clamp(max=side - 2).long()
     frac = position - low
-    rows = torch.arange(len(windows), device=windows.device)
 
     def at(dx: int, dy: int) -> torch.Tensor:
         return windows[rows, (low[:, 1] + dy) * side + low[:, 0] + dx].float()
@@ -413,14 +430,16 @@ def refine_points(
     record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
     cameras = _view_tensors(views, xyz.device)
     passes, spilled = 1, sum(cache.size_bytes() for cache in caches if cache.spill is not None)
+    spare = None
     for index, cache in enumerate(caches):
         if not cache.filled:
             passes += 1
             fill(cache, f"point refinement pass {passes} (window chunk {index + 1} of {len(caches)})")
-        cache.load()
+        cache.load(spare)
         if cache.windows is not None:
             _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, xyz, sums, pixels, moved,
                           record)
+        spare = cache.windows if spare is None else spare  # the first chunk's memory, for the spilled ones
         cache.release()
     displacement = (xyz - means.double()).norm(dim=1)[moved].cpu().numpy()
     before, after = (np.concatenate(record[k]) if record[k] else np.zeros(0) for k in ("before", "after"))
@@ -529,7 +548,7 @@ def _reregister(cache, cameras, targets, old_point, new_point, coefficients, sum
     inside = ((new >= 0) & (new <= side - 1)).all(1)
     ids, old, new = ids[inside], old[inside], new[inside]
     weight = coefficients[pairs.entries[ids], None]
-    change = weight * (window_bilinear(cache.windows[ids], new) - window_bilinear(cache.windows[ids], old))
+    change = weight * (window_bilinear(cache.windows, ids, new) - window_bilinear(cache.windows, ids, old))
     sums.index_add_(0, pairs.rows[ids], change.to(sums.dtype))
 
 
