@@ -188,12 +188,14 @@ def aggregate_weights(
     """
 
     chosen = range(len(views)) if view_ids is None else [int(v) for v in view_ids]
+    shapes = raster.gaussian_shapes(gaussians) if len(chosen) > 1 else None  # 96 bytes a Gaussian, computed once
 
     def hits_per_view() -> Iterable[tuple[int, ViewHits]]:
         for view_id in progress(chosen, desc="weight aggregation", total=len(chosen), unit="view"):
             view = views[view_id]
             hits = raster.view_max_weights(
-                gaussians, view.K, view.cam_from_world, view.width, view.height, tau=tau, backend=backend
+                gaussians, view.K, view.cam_from_world, view.width, view.height, tau=tau, backend=backend,
+                shapes=shapes,
             )
             yield view_id, hits
 

@@ -11,7 +11,7 @@ from raster_oracle import oracle_project, oracle_rasterize
 
 from gsff_plugin.errors import InvalidConfigError, InvalidViewError
 from gsff_plugin.gaussians import Gaussians, matrix_to_quaternion
-from gsff_plugin.raster import project, render, view_max_weights
+from gsff_plugin.raster import gaussian_shapes, project, projection, render, view_max_weights
 from gsff_plugin.raster import weights as raster_weights
 from gsff_plugin.raster.render import sh_colors
 
@@ -290,6 +290,22 @@ def test_torch_pose_and_intrinsics_give_the_same_hits():
     a = view_max_weights(gaussians, K, POSE, WIDTH, HEIGHT)
     b = view_max_weights(gaussians, torch.tensor(K), torch.tensor(POSE), WIDTH, HEIGHT)
     assert torch.equal(a.gaussian_ids, b.gaussian_ids) and torch.equal(a.pixels, b.pixels)
+
+
+def test_kept_shapes_give_the_projection_bit_for_bit(monkeypatch):
+    """``gaussian_shapes`` kept across views (as ``aggregate_weights`` does) gives every output of ``project`` to
+    the bit, over many chunks (a small ``PROJECTION_CHUNK``), in views that see different subsets."""
+    monkeypatch.setattr(projection, "PROJECTION_CHUNK", 256)
+    gaussians = random_scene(3000, seed=41)
+    shapes = gaussian_shapes(gaussians)
+    poses = [POSE, look_at(np.array([2.0, -1.0, -3.0]), np.array([0.5, 0.0, 4.0]))]
+    for pose in poses:
+        plain, kept = project(gaussians, K, pose, WIDTH, HEIGHT), project(gaussians, K, pose, WIDTH, HEIGHT, shapes)
+        assert 100 < int(plain.valid.sum()) < 3000
+        for name in ("means2d", "depths", "conics", "radii", "valid"):
+            assert torch.equal(getattr(plain, name), getattr(kept, name)), name
+    assert not torch.equal(project(gaussians, K, poses[0], WIDTH, HEIGHT).valid,
+                           project(gaussians, K, poses[1], WIDTH, HEIGHT).valid)
 
 
 @pytest.mark.parametrize("block", [1, 2, 8, 16])

@@ -58,6 +58,28 @@ class Projected:
         return torch.where(self.valid[:, None], rects, rects[:, :2].repeat(1, 2))
 
 
+@dataclass
+class Shapes:
+    """The view-independent part of ``project`` for N Gaussians (``gaussian_shapes``), kept across the views of
+    a pass: ``rotations (9, N)`` float64 row-major entries of each unit quaternion's rotation matrix, ``scales
+    (3, N)`` float64 standard deviations (``exp(log_scales)``); 96 bytes a Gaussian."""
+
+    rotations: torch.Tensor
+    scales: torch.Tensor
+
+
+def gaussian_shapes(gaussians: Gaussians) -> Shapes:
+    """Every Gaussian's ``Shapes`` (the numbers ``project`` computes for it in any view)."""
+    n = len(gaussians)
+    shapes = Shapes(torch.empty(9, n, dtype=torch.float64, device=gaussians.device),
+                    torch.empty(3, n, dtype=torch.float64, device=gaussians.device))
+    for start in range(0, n, PROJECTION_CHUNK):
+        rows = slice(start, min(n, start + PROJECTION_CHUNK))
+        shapes.rotations[:, rows], shapes.scales[:, rows] = _rotations_and_scales(gaussians.quats[rows],
+                                                                                  gaussians.log_scales[rows])
+    return shapes
+
+
 def radius_tile_rects(means2d: torch.Tensor, radii: torch.Tensor, width: int, height: int) -> torch.Tensor:
     """(N,4) int64 ``[x0, y0, x1, y1)`` tiles touched by the squares of half-width ``radii`` (float64) around
     ``means2d``, as Inria's ``getRect`` (which works with pixel centres at integers: COLMAP's minus 0.5)."""
@@ -114,8 +136,11 @@ def _as_float64(value, name: str, shapes: tuple[tuple[int, int], ...]) -> np.nda
     return array
 
 
-def project(gaussians: Gaussians, K, cam_from_world, width: int, height: int) -> Projected:
-    """Project every Gaussian into the view (module docstring); ``K``, ``cam_from_world``: numpy or torch."""
+def project(gaussians: Gaussians, K, cam_from_world, width: int, height: int,
+            shapes: Shapes | None = None) -> Projected:
+    """Project every Gaussian into the view (module docstring); ``K``, ``cam_from_world``: numpy or torch;
+    ``shapes``: ``gaussian_shapes(gaussians)`` when projecting them into many views (the same numbers, without
+    computing the rotations and scales again each view)."""
     device = gaussians.device
     fx, fy, cx, cy, R, t = camera_tensors(K, cam_from_world, width, height, device)
     n = len(gaussians)
@@ -138,7 +163,7 @@ def project(gaussians: Gaussians, K, cam_from_world, width: int, height: int) ->
     for start in range(0, n, PROJECTION_CHUNK):
         rows = slice(start, min(n, start + PROJECTION_CHUNK))
         _project_chunk(gaussians.means[rows], gaussians.quats[rows], gaussians.log_scales[rows], view,
-                       projected, start)
+                       projected, start, shapes)
     return projected
 
 
@@ -175,9 +200,21 @@ def _quaternion_map() -> tuple[torch.Tensor, torch.Tensor]:
 _QUAT_MAP, _QUAT_OFFSET = _quaternion_map()
 
 
-def _project_chunk(means, quats, log_scales, view: _View, out: Projected, start: int) -> None:
+def _rotations_and_scales(quats: torch.Tensor, log_scales: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(9, m)`` float64 rotation matrix entries (row-major) of the normalised ``quats (m, 4)`` and ``(3, m)``
+    float64 ``exp(log_scales (m, 3))``, one contiguous vector per entry."""
+    q = quats.to(torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
+    rotation = torch.addmm(_QUAT_OFFSET.to(q.device), qq, _QUAT_MAP.to(q.device)).T.contiguous()
+    return rotation, torch.exp(log_scales.to(torch.float64)).T.contiguous()
+
+
+def _project_chunk(means, quats, log_scales, view: _View, out: Projected, start: int,
+                   shapes: Shapes | None) -> None:
     """Project rows ``start ..`` into ``out``; the covariance only for Gaussians whose radius bound reaches a
-    tile (``lambda_max <= a + c + 0.32 <= ||J||_F^2 max_scale^2 + 0.92``)."""
+    tile (``lambda_max <= a + c + 0.32 <= ||J||_F^2 max_scale^2 + 0.92``); rotations and scales from ``shapes``
+    where given."""
     p = torch.addmm(view.t, means.to(torch.float64), view.R.T)
     z = p[:, 2]
     in_front = z > NEAR_PLANE
@@ -203,11 +240,10 @@ def _project_chunk(means, quats, log_scales, view: _View, out: Projected, start:
     scale, clamped = scale[rows].T.contiguous(), clamped[rows].T.contiguous()
     jacobian = [[torch.add(scale[i] * R[i][k], scale[i] * clamped[i], alpha=-R[2][k]) for k in range(3)]
                 for i in range(2)]
-    q = quats[rows].to(torch.float64)
-    q = q / q.norm(dim=1, keepdim=True)
-    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
-    rotation = torch.addmm(_QUAT_OFFSET.to(q.device), qq, _QUAT_MAP.to(q.device)).T.contiguous()  # (9, m)
-    scales = torch.exp(log_scales[rows].to(torch.float64)).T.contiguous()
+    if shapes is None:
+        rotation, scales = _rotations_and_scales(quats[rows], log_scales[rows])
+    else:
+        rotation, scales = shapes.rotations[:, rows + start], shapes.scales[:, rows + start]
     # A = J R Rg S (2 x 3), cov2d = A A^T.
     A = []
     for i in range(2):

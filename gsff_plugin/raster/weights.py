@@ -16,7 +16,7 @@ import torch
 
 from ..errors import InvalidConfigError
 from ..gaussians import Gaussians
-from .projection import project
+from .projection import Shapes, project
 from .tiles import build_tile_lists, tile_pixels
 from .torch_backend import composite, unpack_keys
 
@@ -44,19 +44,20 @@ class ViewHits:
 
 
 def view_max_weights(gaussians: Gaussians, K, cam_from_world, width: int, height: int, tau: float = 0.1,
-                     backend: str = "auto", budget: int = DEFAULT_BUDGET) -> ViewHits:
+                     backend: str = "auto", budget: int = DEFAULT_BUDGET, shapes: Shapes | None = None) -> ViewHits:
     """Max composition weight >= ``tau`` per Gaussian in one view (module docstring).
 
     ``K (3,3)`` COLMAP-convention intrinsics and ``cam_from_world (4,4)`` world-to-camera, numpy or torch;
     ``backend``: "torch", "triton" (CUDA tensors, or CPU under ``TRITON_INTERPRET=1``) or "auto" (Triton for
-    CUDA tensors when it imports); ``budget``: elements per compositing step (bounds memory).
+    CUDA tensors when it imports); ``budget``: elements per compositing step (bounds memory); ``shapes``:
+    ``projection.gaussian_shapes(gaussians)``, kept across the views of a pass (the same hits, faster).
     """
     if not 0.0 < tau <= 1.0:
         raise InvalidConfigError(f"tau = {tau}: the weight threshold must be in (0, 1]")
     if budget < 1:
         raise InvalidConfigError(f"budget = {budget}: elements per step must be >= 1")
     chosen = resolve_backend(backend, gaussians.device)
-    projected = project(gaussians, K, cam_from_world, width, height)
+    projected = project(gaussians, K, cam_from_world, width, height, shapes)
     opacities = gaussians.opacities.to(torch.float32)
     device = gaussians.device
     if chosen == "triton":
