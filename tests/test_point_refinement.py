@@ -215,6 +215,18 @@ def test_a_small_memory_budget_gives_the_same_points_from_disk_or_in_more_passes
     assert list(tmp_path.iterdir()) == []
 
 
+def test_without_a_temporary_folder_the_chunks_cost_passes(scene, tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "missing"))
+    views, surface = scene
+    lists = [list(range(6))] * len(surface)
+    extents = torch.full((len(surface),), 0.1)
+    built = build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1)
+    stats = built.stats["point_refinement"]
+    assert (stats["window_chunks"], stats["passes_over_views"], stats["spilled_mb"]) == (8, 8, 0)
+    assert "no temporary folder for the descriptor windows" in caplog.text
+    np.testing.assert_array_equal(built.xyz, build(views, surface, extents, lists, refine_radius=10).xyz)
+
+
 def test_chunks_spill_only_while_the_disk_keeps_its_margin(scene, tmp_path, monkeypatch):
     """Seven further chunks of 0.97 MB: as many spill, in order, as the free disk less the margin holds."""
     views, surface = scene

@@ -9,12 +9,13 @@ map folder behind).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import math
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -81,9 +82,8 @@ def map_from_selection(
         )
     sets = selection.weight_sets
     means = selection.gaussians.means
-    with tempfile.TemporaryDirectory(prefix="gsff-windows-") as scratch:
+    with window_scratch(refine is not None and executor is None) as spill_dir:
         clock = time.perf_counter()
-        spill_dir = Path(scratch) if executor is None else None
         caches = make_caches(sets, means, views, refine, extractor.dim, spill_dir) if refine is not None else []
         making = time.perf_counter() - clock
         clock = time.perf_counter()
@@ -144,6 +144,25 @@ def map_from_selection(
             "timings": timings,
         },
     )
+
+
+@contextlib.contextmanager
+def window_scratch(wanted: bool) -> Iterator[Path | None]:
+    """A temporary folder (``tempfile``: ``TMPDIR``) for the point refinement's spilled window chunks, removed
+    on exit; None when not ``wanted`` or when none can be made (then further chunks cost passes, with a
+    warning)."""
+    if not wanted:
+        yield None
+        return
+    try:
+        scratch = tempfile.TemporaryDirectory(prefix="gsff-windows-")
+    except OSError as error:
+        logger.warning("point refinement: no temporary folder for the descriptor windows (%s); window chunks "
+                       "beyond refine_memory_mb will cost more passes over the views (set TMPDIR)", error)
+        yield None
+        return
+    with scratch as folder:
+        yield Path(folder)
 
 
 def build_map(
