@@ -58,7 +58,7 @@ from .aggregation import WeightSets
 from .errors import ExtractorError
 from .progress import progress
 from .refinement import window_corners, window_peaks
-from .registration import softmax_weights
+from .registration import DenseHook, softmax_weights
 from .views import View, project_to_view
 
 CHUNK_POINTS = 4096
@@ -317,7 +317,7 @@ def make_caches(
     return caches
 
 
-def registration_hook(caches: Sequence[WindowCache]) -> Callable[[int, torch.Tensor], None]:
+def registration_hook(caches: Sequence[WindowCache]) -> DenseHook:
     """The ``registration.DenseHook`` that fills, from registration's pass, the first cache and the spilling ones
     (one channels-last copy of each dense map for all of them)."""
     filled = [cache for index, cache in enumerate(caches) if index == 0 or cache.spill is not None]
