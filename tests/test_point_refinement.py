@@ -227,6 +227,29 @@ def test_without_a_temporary_folder_the_chunks_cost_passes(scene, tmp_path, monk
     np.testing.assert_array_equal(built.xyz, build(views, surface, extents, lists, refine_radius=10).xyz)
 
 
+def test_a_spilled_cache_reads_back_its_windows_into_spare_memory_or_new(scene, tmp_path):
+    views, surface = scene
+    selection = make_selection(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
+    extractor = PlaneExtractor(views)
+    dense = [extractor.dense_descriptors(load(views)(view)) for view in views]
+    settings = RefineSettings(radius=4)
+    held = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+    held.fill(lambda v: dense[v], "test")
+    size = held.windows.numel()
+    for spare_size, shared in ((size + 7, True), (size - 1, False), (None, False)):
+        spilled = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+        spilled.spill = tmp_path / "windows.f16"
+        spilled.fill(lambda v: dense[v], "test")
+        assert spilled.windows is None and spilled.spill.stat().st_size == 2 * size
+        spare = None if spare_size is None else torch.full((spare_size,), 7.0, dtype=torch.float16)
+        spilled.load(spare)
+        assert torch.equal(spilled.windows, held.windows)
+        if spare is not None:
+            assert (spilled.windows.data_ptr() == spare.data_ptr()) == shared
+        spilled.release()
+        assert not spilled.spill.exists()
+
+
 def test_chunks_spill_only_while_the_disk_keeps_its_margin(scene, tmp_path, monkeypatch):
     """Seven further chunks of 0.97 MB: as many spill, in order, as the free disk less the margin holds."""
     views, surface = scene
