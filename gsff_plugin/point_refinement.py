@@ -191,6 +191,10 @@ class WindowCache:
         """Bytes one (point, view) pair's window takes."""
         return (2 * radius + 1) ** 2 * dim * 2
 
+    def shape(self) -> tuple[int, int, int]:
+        """``(P, S*S, D)``: the shape of all the cache's windows."""
+        return len(self.pairs.rows), (2 * self.radius + 1) ** 2, self.dim
+
     def size_bytes(self) -> int:
         """Bytes of all the cache's windows."""
         return len(self.pairs.rows) * self.pair_bytes(self.radius, self.dim)
@@ -201,7 +205,7 @@ class WindowCache:
         else into new memory."""
         if self.spill is None or self.windows is not None or not self.spill.exists():
             return
-        shape = (len(self.pairs.rows), (2 * self.radius + 1) ** 2, self.dim)
+        shape = self.shape()
         size = math.prod(shape)
         device = self.pairs.rows.device
         reuse = (spare is not None and device.type == spare.device.type == "cpu" and spare.dtype == torch.float16
@@ -264,9 +268,8 @@ class WindowCache:
     def join(self, parts: Sequence[WindowPart]) -> WindowPart:
         """``parts`` (``gather``'s, of distinct views) as one part on the CPU: what a worker sends back."""
         if not parts:
-            side = 2 * self.radius + 1
             parts = [WindowPart(torch.zeros(0, dtype=torch.int64),
-                                torch.zeros(0, side * side, self.dim, dtype=torch.float16))]
+                                torch.zeros(0, *self.shape()[1:], dtype=torch.float16))]
         return WindowPart(torch.cat([p.ids.cpu() for p in parts]), torch.cat([p.windows.cpu() for p in parts]))
 
     def write(self, part: WindowPart) -> None:
@@ -275,16 +278,15 @@ class WindowCache:
         if not len(part.ids):
             return
         if self.spill is not None:
-            shape = (len(self.pairs.rows), *part.windows.shape[1:])
             # Mapped for this part only: its pages leave the process's memory when the map is closed.
-            rows = np.memmap(self.spill, dtype=np.float16, mode="r+" if self.spill.exists() else "w+", shape=shape)
+            rows = np.memmap(self.spill, dtype=np.float16, mode="r+" if self.spill.exists() else "w+",
+                             shape=self.shape())
             rows[part.ids.cpu().numpy()] = part.windows.cpu().numpy()
             del rows  # no flush: ``load`` reads the pages back from the page cache
             return
         device = self.pairs.rows.device
         if self.windows is None:
-            self.windows = torch.zeros(len(self.pairs.rows), *part.windows.shape[1:], dtype=torch.float16,
-                                       device=device)
+            self.windows = torch.zeros(self.shape(), dtype=torch.float16, device=device)
         self.windows[part.ids.to(device)] = part.windows.to(device)
 
 

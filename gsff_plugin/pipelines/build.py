@@ -111,7 +111,7 @@ def map_from_selection(
         )
         xyz = means.double()
         if caches:
-            gathered = sum(cache.seconds for cache in caches)
+            gathered = sum(cache.seconds for cache in caches)  # registration's pass: the others come later
             clock = time.perf_counter()
             refined = refine_points(
                 sets, means, selection.gaussians.scales.amax(dim=1), descriptors,
