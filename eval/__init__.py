@@ -6,6 +6,8 @@
 - ``metrics``: per-query errors (``compute_errors``), medians and recall (``summarize``), scene averages.
 - ``report``: JSON, per-query CSV and markdown tables in the paper's format.
 - ``plots``: trajectory from above coloured by error, cumulative error curves (PNG).
+- ``noise``: how much of the errors is the ground truth's own (the three-cornered hat over two localizations),
+  and what a query-by-query comparison of them can decide.
 
 The paper's two benchmarks end to end are pipelines: ``gsff_plugin.pipelines.cambridge`` and
 ``gsff_plugin.pipelines.sevenscenes``.
