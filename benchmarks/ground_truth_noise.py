@@ -4,8 +4,10 @@ Reads two hloc results files A and B of the same queries and the ground truth, t
 hold (minus ``--exclude``), and prints the three-cornered hat over the camera centres
 (``gsff_plugin.eval.noise``): the rms distances between A, B and the ground truth, the rms error of each that
 they imply, and, for errors of those sizes, how often A should have the lower error against the ground truth
-and how likely at least ``--min-wins`` of the queries are, beside what a perfect A would get. Distances are
-printed in cm (0.01 model units, the unit of docs/RESULTS.md).
+and how likely at least ``--min-wins`` of the queries are, beside what a perfect A would get. Error that A and
+B share (the same hard query misleading both) counts as the ground truth's: on a synthetic scene with exact
+ground truth two DISK localizations gave it 2 cm (docs/RESULTS.md). Distances are printed in cm (0.01 model
+units, the unit of docs/RESULTS.md).
 
     python benchmarks/ground_truth_noise.py --gt ../shared/data/real/snowmiku_colmap/sparse \\
         --a split=RESULTS_A.txt --b sfm=RESULTS_B.txt [--exclude NAME] [--min-wins 9]
@@ -67,7 +69,8 @@ def main() -> None:
           f"{CM * hat.distance_gt_b:.3f}, {label_a} - {label_b} {CM * hat.distance_a_b:.3f}")
     print(f"implied rms error cm: ground truth {CM * hat.rms_gt:.3f}, {label_a} {CM * hat.rms_a:.3f}, "
           f"{label_b} {CM * hat.rms_b:.3f} (variances x1e4: {CM**2 * hat.variance_gt:.3f}, "
-          f"{CM**2 * hat.variance_a:.3f}, {CM**2 * hat.variance_b:.3f})")
+          f"{CM**2 * hat.variance_a:.3f}, {CM**2 * hat.variance_b:.3f}); error {label_a} and {label_b} share counts "
+          "as the ground truth's: its figure is an upper bound")
     print(f"measured: median centre error cm {label_a} {CM * np.median(errors_a):.3f}, {label_b} "
           f"{CM * np.median(errors_b):.3f}; {label_a} lower on {int((errors_a < errors_b).sum())} of {len(names)}")
     for what, rms_a in ((label_a, hat.rms_a), (f"a perfect {label_a}", 0.0)):

@@ -1,14 +1,15 @@
 """How much of a pose error is the ground truth's own: the three-cornered hat over camera centres.
 
 Two localizations A and B of the same queries and the ground truth G are three estimates of each camera centre.
-If their errors against the unknown true centres are independent, zero-mean and isotropic, the mean squared
-distances between them add up: ``E|A-G|^2 = s_A + s_G``, ``E|B-G|^2 = s_B + s_G``, ``E|A-B|^2 = s_A + s_B``,
+If their errors against the unknown true centres are independent and zero-mean, the mean squared distances
+between them add up: ``E|A-G|^2 = s_A + s_G``, ``E|B-G|^2 = s_B + s_G``, ``E|A-B|^2 = s_A + s_B``,
 ``s_X`` being X's mean squared 3D error. Solving the three gives each one's own error, the ground truth's
 included (the "three-cornered hat" of clock comparisons). Errors A and B share (the same query image, the same
-features) make ``E|A-B|^2`` smaller and the ground truth's share larger: read ``rms_gt`` as an upper bound.
+features, a hard query misleading both the same way) make ``E|A-B|^2`` smaller and the ground truth's share
+larger: read ``rms_gt`` as an upper bound.
 By default (``robust``) each mean squared distance is estimated from the median squared distance as a Gaussian's
-(``|X-Y|^2`` is then ``E|X-Y|^2 / 3`` times a chi-square of 3 degrees of freedom), so that the few queries whose
-pose is far off (a wrong pose, a failed refinement) do not decide it.
+(``|X-Y|^2`` is then ``E|X-Y|^2 / 3`` times a chi-square of 3 degrees of freedom, for isotropic errors), so that
+the few queries whose pose is far off (a wrong pose, a failed refinement) do not decide it.
 
 ``win_probability`` then says what a per-query comparison against G can decide: how often A's error against G
 is below B's, and how likely at least ``min_wins`` of ``num_queries`` such wins are, for errors with those rms
