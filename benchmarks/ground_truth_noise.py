@@ -27,7 +27,7 @@ from gsff_plugin.eval.readers import read_gt, read_results
 CM = 100.0
 """Printed distances: model units x 100 (cm for the snowmiku models, whose unit is the metre)."""
 TARGET_RATE = 9 / 13
-"""Default ``--min-wins`` as a share of the queries: issue 17's 9 of 13."""
+"""Default ``--min-wins`` as a share of the queries: the 9 of 13 that docs/RESULTS.md's snowmiku target asks."""
 
 
 def labelled(text: str) -> tuple[str, Path]:
