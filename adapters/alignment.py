@@ -26,8 +26,8 @@ import pycolmap
 import torch
 
 from gsff_plugin import logger
+from gsff_plugin.build.select import knn_distances
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.sampling import knn_distances
 from gsff_plugin.views import View
 
 from .colmap import pose_matrix

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import torch
 
+from gsff_plugin.build.select import knn_distances
 from gsff_plugin.errors import InputFileError
 from gsff_plugin.gaussians import SH_C0, Gaussians
-from gsff_plugin.sampling import knn_distances
 
 
 def gaussians_from_points3d(

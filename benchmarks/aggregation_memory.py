@@ -18,7 +18,7 @@ from types import SimpleNamespace
 
 import torch
 
-from gsff_plugin.aggregation import aggregate_hits
+from gsff_plugin.build.aggregate import aggregate_hits
 
 
 def resident_kib(field: str) -> int:

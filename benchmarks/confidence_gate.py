@@ -39,10 +39,11 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
 from gsff_plugin import logger
+from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
-from gsff_plugin.pipelines.localize import LocalizationResult, LocalizerConfig, doubts, localize_image
+from gsff_plugin.pipelines.localize import LocalizationResult, doubts, localize_image
 
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "gsff-confidence-gate"
 SCENES = {

@@ -137,8 +137,9 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     from gsff_plugin.adapters.synthetic_io import write_scene
     from gsff_plugin.eval.metrics import compute_errors, summarize
 
+    from gsff_plugin.config import LocalizerConfig
     from gsff_plugin.pipelines.build import build_map
-    from gsff_plugin.pipelines.localize import LocalizerConfig, localize
+    from gsff_plugin.pipelines.localize import localize
     from gsff_plugin.synthetic import make_scene
 
     on_gpu = device_name == "cuda"

@@ -72,10 +72,10 @@ def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
 
 
 def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int, dim: int = 128) -> None:
-    from gsff_plugin.aggregation import aggregate_hits, merge_weight_sets
+    from gsff_plugin.build.aggregate import aggregate_hits, merge_weight_sets
+    from gsff_plugin.build.register import DescriptorSums, merge_descriptor_sums
     from gsff_plugin.executors import tree_reduce, view_chunks
     from gsff_plugin.raster import ViewHits
-    from gsff_plugin.registration import DescriptorSums, merge_descriptor_sums
 
     generator = torch.Generator().manual_seed(0)
     print(f"\n{num_gaussians} Gaussians, {hits_per_view} hits per view, chunks of 32 views, D = {dim}\n")

@@ -26,7 +26,7 @@ import torch
 from gsff_plugin.adapters.pose import estimate_pose
 
 from gsff_plugin.features import get_extractor
-from gsff_plugin.matching import match_descriptors, prepare_map
+from gsff_plugin.query.match import match_descriptors, prepare_map
 
 WIDTH, HEIGHT, FOCAL = 640, 480, 500.0
 PHOTO = Path(__file__).resolve().parents[2] / "shared/data/real/snowmiku_colmap/images/20240212_003919.jpg"

@@ -40,8 +40,8 @@ from gsff_plugin.adapters.ply import write_ply
 from gsff_plugin.adapters.points_init import gaussians_from_points3d
 
 from gsff_plugin import logger
+from gsff_plugin.build.select import knn_distances
 from gsff_plugin.errors import InputFileError, NameMismatchError
-from gsff_plugin.sampling import knn_distances
 
 QUERY_EVERY = 8
 """Every 8th photo by sorted name is held out (Inria 3DGS's ``llffhold``: indices 0, 8, 16, ...)."""

@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from gsff_plugin.sampling import first_free_best, knn_indices
+from gsff_plugin.build.select import first_free_best, knn_indices
 
 
 def surface_points(num: int, generator: torch.Generator) -> torch.Tensor:

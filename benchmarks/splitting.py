@@ -12,8 +12,8 @@ import time
 
 import torch
 
+from gsff_plugin.build.split import split_gaussians
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.splitting import split_gaussians
 
 
 def random_gaussians(num: int, sh_degree: int, device: str, seed: int = 0) -> Gaussians:

@@ -36,8 +36,9 @@ from gsff_plugin.eval.metrics import compute_errors
 from real_scenes import read_scene
 
 from gsff_plugin.cli.threads import apply_thread_policy
+from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.gsff_map import GSFFMap
-from gsff_plugin.pipelines.localize import LocalizerConfig, localize_image
+from gsff_plugin.pipelines.localize import localize_image
 
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 
@@ -89,7 +90,7 @@ def refine_timing(count: int, repeats: int) -> str:
     """Min / median ms of one refinement round of ``count`` points on a random dense map, and the points kept."""
     import pycolmap
 
-    from gsff_plugin.refinement import refine_correspondences
+    from gsff_plugin.query.refine import refine_correspondences
 
     width, height, dim, focal = 640, 480, 128, 500.0
     rng = np.random.default_rng(0)

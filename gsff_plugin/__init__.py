@@ -38,11 +38,11 @@ def __getattr__(name: str):
     if name not in __all__:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from .adapters.map_io import read_map
-    from .config import BuildConfig
+    from .config import BuildConfig, LocalizerConfig
     from .gsff_map import GSFFMap
     from .pipelines.build import build_map
     from .pipelines.demo import run_demo
-    from .pipelines.localize import LocalizationResult, LocalizerConfig, localize, localize_image
+    from .pipelines.localize import LocalizationResult, localize, localize_image
 
     api = {"read_map": read_map, "BuildConfig": BuildConfig, "GSFFMap": GSFFMap, "build_map": build_map,
            "run_demo": run_demo, "LocalizationResult": LocalizationResult, "LocalizerConfig": LocalizerConfig,

@@ -13,13 +13,14 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from .build.refine_points import RefineSettings
+from .build.register import SAMPLE_AT
+from .build.split import check_beta
 from .errors import InvalidConfigError
 from .features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
 from .features.base import MIN_IMAGE_SIZE
-from .point_refinement import RefineSettings
+from .query.refine import MAX_POINTS
 from .raster.weights import BACKENDS
-from .registration import SAMPLE_AT
-from .splitting import check_beta
 
 METHODS = ("split", "plug")
 PLUG_ANCHORS = 16384
@@ -141,9 +142,7 @@ class BuildConfig:
     @staticmethod
     def preset(name: str, **overrides: Any) -> BuildConfig:
         """The named preset (``split``, ``plug``, ``split-fast``, ``plug-fast``) with some fields replaced."""
-        if name not in PRESETS:
-            raise InvalidConfigError(f"preset {name!r} is unknown; use one of {', '.join(PRESETS)}")
-        return replace(PRESETS[name], **overrides)
+        return _preset(PRESETS, name, overrides)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict of every field."""
@@ -183,3 +182,84 @@ PRESETS: dict[str, BuildConfig] = {
     "split-fast": BuildConfig(method="split", anchors=2 * PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
     "plug-fast": BuildConfig(method="plug", anchors=PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
 }
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    """Query-side settings: STDLoc's for matching and the first pose (see REFERENCE.md), then the refinement,
+    then the confidence gate.
+
+    ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
+    resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
+    ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
+    A pose the gate does not pass is a failure with reason ``low_confidence`` (thresholds measured by
+    ``benchmarks/confidence_gate.py``, docs/RESULTS.md); the refinement's thresholds apply only when it ran.
+    Each field's ``metadata["help"]`` is the help of its ``gsff localize`` flag (``cli.options``).
+    """
+
+    num_keypoints: int = field(default=2048, metadata={"help": "query keypoints"})
+    match_threshold: float = field(default=0.0, metadata={"help": "minimum cosine of a match, in [-1, 1]"})
+    mutual: bool = field(default=False, metadata={"help": "keep mutual nearest neighbours only"})
+    ransac_max_error: float = field(default=12.0, metadata={"help": "RANSAC threshold in px at a 640 px longest edge"})
+    min_trials: int = field(default=1000, metadata={"help": "least RANSAC trials"})
+    max_trials: int = field(default=100000, metadata={"help": "most RANSAC trials"})
+    confidence: float = field(default=0.99999, metadata={"help": "RANSAC confidence, in (0, 1)"})
+    seed: int = field(default=0, metadata={"help": "RANSAC seed"})
+    refine_iterations: int = field(default=2, metadata={
+        "help": "rounds of dense refinement after the first pose (0: none; needs an extractor with dense "
+                "descriptors, DISK)"})
+    refine_radius: int = field(default=2, metadata={"help": "refinement window radius, px"})
+    refine_min_score: float = field(default=0.75, metadata={"help": "least cosine of a refined point"})
+    refine_max_error: float = field(default=2.0, metadata={
+        "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
+    refine_max_points: int = field(default=MAX_POINTS, metadata={
+        "help": "most map points in view a refinement round looks for, spread over the image"})
+    precision: str = field(default="auto", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: extraction "
+                "2.3x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
+        "choices": PRECISIONS})
+    confidence_gate: bool = field(default=True, metadata={
+        "help": "judge every pose by the thresholds below (--no-confidence-gate: every pose PnP finds is returned)"})
+    min_inliers: int = field(default=70, metadata={"help": "gate: fewest RANSAC inliers of the first pose"})
+    min_inlier_ratio: float = field(default=0.04, metadata={"help": "gate: fewest inliers of the first pose per match"})
+    min_refined_inliers: int = field(default=0, metadata={
+        "help": "gate: fewest inliers of the refined pose (a refinement that gave no pose counts 0)"})
+    max_refine_rotation_deg: float = field(default=5.0, metadata={
+        "help": "gate: largest rotation (deg) from the first pose to the refined one"})
+    max_refine_shift: float = field(default=0.1, metadata={
+        "help": "gate: largest camera-centre move from the first pose to the refined one, per median inlier depth"})
+
+    def __post_init__(self) -> None:
+        check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
+                              "refine_radius": 1, "refine_max_points": 1, "seed": None, "min_inliers": 0,
+                              "min_refined_inliers": 0})
+        if self.max_trials < self.min_trials:
+            raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
+        for name in ("match_threshold", "refine_min_score"):
+            check_number(self, name, -1.0, 1.0, "a cosine in [-1, 1]")
+        for name in ("ransac_max_error", "refine_max_error", "max_refine_rotation_deg", "max_refine_shift"):
+            check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
+        check_number(self, "min_inlier_ratio", 0.0, 1.0, "a share in [0, 1]")
+        if not 0 < self.confidence < 1:
+            raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
+
+    @staticmethod
+    def preset(name: str, **overrides: Any) -> LocalizerConfig:
+        """The named preset (``default``, ``sparse``, ``fast``) with some fields replaced."""
+        return _preset(LOCALIZER_PRESETS, name, overrides)
+
+
+LOCALIZER_PRESETS: dict[str, LocalizerConfig] = {
+    "default": LocalizerConfig(),
+    "sparse": LocalizerConfig(refine_iterations=0),
+    "fast": LocalizerConfig(match_threshold=0.5, min_trials=100, max_trials=1000, refine_iterations=0),
+}
+"""``default``: STDLoc's accurate setting, then 2 rounds of dense refinement; ``sparse``: the same without
+refinement (STDLoc's sparse stage alone); ``fast``: threshold 0.5, 100..1000 RANSAC trials, no refinement."""
+
+
+def _preset(presets: dict[str, Any], name: str, overrides: dict[str, Any]) -> Any:
+    """``presets[name]`` with the fields of ``overrides`` replaced; InvalidConfigError for an unknown name."""
+    if name not in presets:
+        raise InvalidConfigError(f"preset {name!r} is unknown; use one of {', '.join(presets)}")
+    return replace(presets[name], **overrides)

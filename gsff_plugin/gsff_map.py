@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from .errors import MapFormatError
-from .matching import MapDescriptors, prepare_map
+from .query.match import MapDescriptors, prepare_map
 from .views import View
 
 DESCRIPTOR_BYTES_ON_DISK = 2

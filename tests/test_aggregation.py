@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.aggregation import WeightSets, aggregate_hits, aggregate_weights, parent_scores
+from gsff_plugin.build.aggregate import WeightSets, aggregate_hits, aggregate_weights, parent_scores
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.views import View
 

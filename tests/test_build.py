@@ -32,7 +32,7 @@ def test_exported_model_tracks_are_argmax_pixels_inside_the_gaussians_footprint(
     from gsff_plugin.adapters.map_io import read_map
 
     from gsff_plugin import raster
-    from gsff_plugin.splitting import split_gaussians
+    from gsff_plugin.build.split import split_gaussians
 
     out_dir, _ = demo_run
     gsff_map = read_map(out_dir / "map")

@@ -9,9 +9,8 @@ from gsff_plugin.eval.readers import GT_FORMATS
 
 from gsff_plugin.cli import build_parser
 from gsff_plugin.cli.options import config_arguments
-from gsff_plugin.config import PRESETS, BuildConfig
+from gsff_plugin.config import LOCALIZER_PRESETS, PRESETS, BuildConfig, LocalizerConfig
 from gsff_plugin.features import available_extractors
-from gsff_plugin.pipelines.localize import LOCALIZER_PRESETS, LocalizerConfig
 
 
 def subparser(command: str):

@@ -2,9 +2,8 @@
 
 import pytest
 
-from gsff_plugin.config import BuildConfig
+from gsff_plugin.config import BuildConfig, LocalizerConfig
 from gsff_plugin.errors import InvalidConfigError
-from gsff_plugin.pipelines.localize import LocalizerConfig
 from gsff_plugin.pipelines.sfm_map import SfMConfig
 
 FIELDS = [(BuildConfig, "anchors", 1), (BuildConfig, "seed", None), (LocalizerConfig, "num_keypoints", 1),

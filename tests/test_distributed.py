@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.aggregation import WeightSets, aggregate_hits, merge_weight_sets
+from gsff_plugin.build.aggregate import WeightSets, aggregate_hits, merge_weight_sets
+from gsff_plugin.build.register import descriptor_sums, finish_descriptors, merge_descriptor_sums, register_descriptors
 from gsff_plugin.executors import LocalExecutor, tree_reduce, view_chunks
 from gsff_plugin.raster import ViewHits
-from gsff_plugin.registration import descriptor_sums, finish_descriptors, merge_descriptor_sums, register_descriptors
 from gsff_plugin.views import View
 
 
@@ -278,7 +278,8 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
 
     from gsff_plugin.adapters import read_results
 
-    from gsff_plugin.pipelines.localize import LocalizerConfig, localize
+    from gsff_plugin.config import LocalizerConfig
+    from gsff_plugin.pipelines.localize import localize
 
     map_dir, _ = tiny_reference_dir
     lines = (tiny_scene_dir / "queries_with_intrinsics.txt").read_text().splitlines()

@@ -20,7 +20,7 @@ from gsff_plugin.features import (
     get_extractor,
     register_extractor,
 )
-from gsff_plugin.matching import match_descriptors
+from gsff_plugin.query.match import match_descriptors
 
 SNOWMIKU = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "snowmiku_colmap"
 needs_snowmiku = pytest.mark.skipif(not SNOWMIKU.is_dir(), reason="../shared/data/real/snowmiku_colmap is absent")

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from gsff_plugin.aggregation import aggregate_hits
+from gsff_plugin.build.aggregate import aggregate_hits
 from gsff_plugin.raster import view_max_weights
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))

@@ -18,7 +18,7 @@ from test_matching import brute_force, check, unit_rows
 from test_raster import HEIGHT, POSE, WIDTH, K, make, random_scene, surface_scene
 
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.matching import match_descriptors, prepare_map
+from gsff_plugin.query.match import match_descriptors, prepare_map
 from gsff_plugin.raster import render, view_max_weights
 
 WEIGHT_ATOL = 1e-6

@@ -121,7 +121,7 @@ def deferred_imports() -> list[str]:
 def test_every_module_is_found_and_has_a_layer():
     layers = {layer(name) for name in MODULES}
     assert layers == {"package", "core", "adapters", "eval", "pipelines", "cli"}
-    assert layer("gsff_plugin.pipelines.build") == "pipelines" and layer("gsff_plugin.sampling") == "core"
+    assert layer("gsff_plugin.pipelines.build") == "pipelines" and layer("gsff_plugin.build.select") == "core"
     assert "gsff_plugin.adapters.map_io" in MODULES and "gsff_plugin.eval.metrics" in MODULES
 
 

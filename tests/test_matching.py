@@ -1,10 +1,10 @@
-"""Chunked cosine nearest-neighbour matching (gsff_plugin.matching) against a numpy brute force."""
+"""Chunked cosine nearest-neighbour matching (gsff_plugin.query.match) against a numpy brute force."""
 
 import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.matching import CPU_SEARCH_ROWS, _bucket_size, many_to_one_count, match_descriptors, prepare_map
+from gsff_plugin.query.match import CPU_SEARCH_ROWS, _bucket_size, many_to_one_count, match_descriptors, prepare_map
 
 PREFILTERS = ["float32", "bfloat16"]
 

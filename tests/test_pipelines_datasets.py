@@ -606,7 +606,7 @@ def test_cambridge_scenes_on_two_ray_workers_equal_the_single_process_run(local_
     from gsff_plugin.adapters.map_io import read_map
     from gsff_plugin.adapters.ply import write_ply
 
-    from gsff_plugin.pipelines.localize import LocalizerConfig
+    from gsff_plugin.config import LocalizerConfig
 
     for name, train_views in (("OldHospital", range(6)), ("ShopFacade", range(5))):
         synthetic_as_cambridge(small_scene, tmp_path, name, list(train_views))

@@ -1,4 +1,4 @@
-"""Point refinement (gsff_plugin.point_refinement) on a plane of known geometry seen by an analytic descriptor field.
+"""Point refinement (gsff_plugin.build.refine_points) on a plane of known geometry seen by an analytic descriptor field.
 
 The surface is the plane Z = DEPTH; every view's dense map is, at each pixel centre, the descriptor of the plane
 point its ray meets: random Fourier features of (X, Y), so a plane point has the same descriptor in every view
@@ -18,12 +18,8 @@ import torch.nn.functional as F
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.synthetic_io import write_scene
 
-from gsff_plugin.aggregation import WeightSets
-from gsff_plugin.config import BuildConfig
-from gsff_plugin.features.base import Extractor, sample_dense
-from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.pipelines.build import build_map, map_from_selection
-from gsff_plugin.point_refinement import (
+from gsff_plugin.build.aggregate import WeightSets
+from gsff_plugin.build.refine_points import (
     SPILL_MARGIN_MB,
     RefineSettings,
     WindowCache,
@@ -32,7 +28,11 @@ from gsff_plugin.point_refinement import (
     searched_pairs,
     triangulate,
 )
-from gsff_plugin.sampling import Selection
+from gsff_plugin.build.select import Selection
+from gsff_plugin.config import BuildConfig
+from gsff_plugin.features.base import Extractor, sample_dense
+from gsff_plugin.gaussians import Gaussians
+from gsff_plugin.pipelines.build import build_map, map_from_selection
 from gsff_plugin.synthetic import make_scene
 from gsff_plugin.views import View, project_to_view
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from gsff_plugin.adapters.pose import estimate_pose
 
-from gsff_plugin.matching import match_descriptors
+from gsff_plugin.query.match import match_descriptors
 
 WIDTH, HEIGHT = 640, 480
 

@@ -1,11 +1,11 @@
-"""Dense refinement (gsff_plugin.refinement) against closed-form peaks, and in the localizer."""
+"""Dense refinement (gsff_plugin.query.refine) against closed-form peaks, and in the localizer."""
 
 import numpy as np
 import pycolmap
 import pytest
 import torch
 
-from gsff_plugin.refinement import project_points, refine_correspondences
+from gsff_plugin.query.refine import project_points, refine_correspondences
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 50.0
 SIGMA = 1.2
@@ -118,7 +118,7 @@ def window_oracle(dense, xyz, descriptors, cam, pose, radius, min_score):
 def test_tile_products_give_the_windows_of_a_per_point_oracle(monkeypatch, size, radius, blocks_per_step):
     """Thousands of points (several row blocks per tile, tiles cut by the image's edge, steps of a few blocks)
     on a smooth random descriptor map: the same points, pixels and scores as the per-point float64 oracle."""
-    from gsff_plugin import refinement
+    from gsff_plugin.query import refine as refinement
 
     monkeypatch.setattr(refinement, "BLOCKS_PER_STEP", blocks_per_step)
     width, height = size
@@ -161,7 +161,7 @@ def turns_oracle(pixels: np.ndarray, max_points: int, cell: int) -> list[int]:
 
 @pytest.mark.parametrize(("max_points", "cell"), [(1, 16), (37, 16), (400, 8), (999, 16), (5000, 16)])
 def test_spread_points_lets_the_cells_take_turns(max_points, cell):
-    from gsff_plugin.refinement import spread_points
+    from gsff_plugin.query.refine import spread_points
 
     rng = np.random.default_rng(5)
     # Uneven density: most points in one corner, a few everywhere else.
@@ -176,7 +176,7 @@ def test_spread_points_lets_the_cells_take_turns(max_points, cell):
 def test_a_capped_round_looks_for_the_spread_points_only():
     """``max_points`` below the points in view: the result is the uncapped one restricted to the points the
     cells' turns choose (``turns_oracle`` on their projections' pixels), with the same pixels and scores."""
-    from gsff_plugin.refinement import CELL
+    from gsff_plugin.query.refine import CELL
 
     rng = np.random.default_rng(7)
     noise = torch.from_numpy(rng.standard_normal((1, 16, HEIGHT + 2, WIDTH + 2))).float()

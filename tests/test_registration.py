@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from gsff_plugin.aggregation import aggregate_hits
+from gsff_plugin.build.aggregate import aggregate_hits
+from gsff_plugin.build.register import register_descriptors, softmax_weights
 from gsff_plugin.errors import InputFileError
-from gsff_plugin.registration import register_descriptors, softmax_weights
 from gsff_plugin.views import View
 
 WIDTH, HEIGHT = 8, 6

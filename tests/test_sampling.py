@@ -3,13 +3,13 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-import gsff_plugin.sampling as sampling
-from gsff_plugin.aggregation import aggregate_hits, parent_scores
+import gsff_plugin.build.select as sampling
+from gsff_plugin.build.aggregate import aggregate_hits, parent_scores
+from gsff_plugin.build.select import first_free_best, knn_indices, sample_salient, select_map_gaussians
+from gsff_plugin.build.split import split_gaussians
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.errors import FrameMismatchError, InvalidConfigError
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.sampling import first_free_best, knn_indices, sample_salient, select_map_gaussians
-from gsff_plugin.splitting import split_gaussians
 
 
 def clustered_points(num, seed=0):

@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
+from gsff_plugin.build.split import split_gaussians
 from gsff_plugin.gaussians import Gaussians
-from gsff_plugin.splitting import split_gaussians
 
 
 def random_gaussians(num: int, seed: int = 0, dtype=torch.float64) -> Gaussians:

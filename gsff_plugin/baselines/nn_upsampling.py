@@ -18,11 +18,11 @@ from collections.abc import Sequence
 import torch
 
 from .. import logger
-from ..aggregation import aggregate_weights
+from ..build.aggregate import aggregate_weights
+from ..build.select import Selection, knn_indices, sample_salient
 from ..config import BuildConfig
 from ..errors import FrameMismatchError
 from ..gaussians import Gaussians
-from ..sampling import Selection, knn_indices, sample_salient
 from ..views import View
 
 NEIGHBOURS = 3

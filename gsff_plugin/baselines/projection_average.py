@@ -18,13 +18,13 @@ from collections.abc import Sequence
 import torch
 
 from .. import logger
-from ..aggregation import aggregate_hits
+from ..build.aggregate import aggregate_hits
+from ..build.select import Selection, sample_salient
 from ..config import BuildConfig
 from ..errors import FrameMismatchError
 from ..gaussians import Gaussians
 from ..raster import ViewHits
 from ..raster.projection import NEAR_PLANE
-from ..sampling import Selection, sample_salient
 from ..views import View, project_to_view
 
 

@@ -34,9 +34,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def _presets(parser: argparse.ArgumentParser) -> None:
-    """``--method`` and ``--localizer``, with the presets of ``config.PRESETS`` and ``localize.LOCALIZER_PRESETS``."""
-    from ..config import PRESETS
-    from ..pipelines.localize import LOCALIZER_PRESETS
+    """``--method`` and ``--localizer``, with the presets of ``config.PRESETS`` and ``config.LOCALIZER_PRESETS``."""
+    from ..config import LOCALIZER_PRESETS, PRESETS
 
     parser.add_argument("--method", default="split", choices=list(PRESETS),
                         help="build preset: split (SplitGS-Loc), plug (PlugGS-Loc), split-fast, plug-fast")
@@ -78,7 +77,7 @@ def register(subparsers) -> None:
 
 
 def _localizer(args):
-    from ..pipelines.localize import LocalizerConfig
+    from ..config import LocalizerConfig
 
     return LocalizerConfig.preset(args.localizer)
 

@@ -22,8 +22,8 @@ def register(subparsers) -> None:
 
 
 def add_settings(parser) -> None:
-    """``--preset`` (``localize.LOCALIZER_PRESETS``) and one flag per ``LocalizerConfig`` setting."""
-    from ..pipelines.localize import LOCALIZER_PRESETS, LocalizerConfig
+    """``--preset`` (``config.LOCALIZER_PRESETS``) and one flag per ``LocalizerConfig`` setting."""
+    from ..config import LOCALIZER_PRESETS, LocalizerConfig
     from .options import add_config_arguments
 
     parser.add_argument("--preset", default="default", choices=list(LOCALIZER_PRESETS),
@@ -33,7 +33,8 @@ def add_settings(parser) -> None:
 
 
 def run(args) -> int:
-    from ..pipelines.localize import LocalizerConfig, localize
+    from ..config import LocalizerConfig
+    from ..pipelines.localize import localize
     from .options import config_arguments
 
     config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))

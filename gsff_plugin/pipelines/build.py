@@ -27,6 +27,9 @@ from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, write_map
 from ..adapters.outputs import check_output
 from ..baselines import SELECTORS
+from ..build.refine_points import RefineSettings, make_caches, refine_points, registration_hook
+from ..build.register import LoadImageFn, register_descriptors
+from ..build.select import Selection, select_map_gaussians
 from ..config import BuildConfig
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, InvalidConfigError
@@ -35,9 +38,6 @@ from ..features import Extractor, get_extractor
 from ..features.base import MIN_IMAGE_SIZE
 from ..gaussians import Gaussians
 from ..gsff_map import GSFFMap, Observations
-from ..point_refinement import RefineSettings, make_caches, refine_points, registration_hook
-from ..registration import LoadImageFn, register_descriptors
-from ..sampling import Selection, select_map_gaussians
 from ..views import View
 from .mapreduce import Aggregator, WindowFiller, make_executor, register_descriptors_on
 

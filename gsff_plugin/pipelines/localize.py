@@ -1,7 +1,7 @@
 """Localization of query images against a GSFF map: keypoints, direct 2D-3D matching, pycolmap absolute pose,
 then (``refine_iterations``) dense refinement: the map points are looked for in the query's dense descriptor map
 around their projections under the pose, and the pose is estimated again from those correspondences
-(``gsff_plugin.refinement``; needs an extractor with dense descriptors, DISK).
+(``gsff_plugin.query.refine``; needs an extractor with dense descriptors, DISK).
 
 ``localize_image`` handles one query with the map already loaded (for applications); ``localize`` runs a batch
 from an hloc query list and writes hloc results, per-query JSON-lines statistics and a summary. A query that
@@ -16,7 +16,7 @@ import json
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,21 +31,20 @@ from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
 from ..adapters.outputs import same_file
 from ..adapters.pose import estimate_pose
-from ..config import check_integers, check_number
+from ..config import LocalizerConfig
 from ..devices import resolve_device
 from ..errors import (
     GSFFError,
     InputFileError,
-    InvalidConfigError,
     MapFormatError,
     OutputExistsError,
     UnsupportedCameraError,
 )
-from ..features import PRECISIONS, get_extractor
+from ..features import get_extractor
 from ..gsff_map import GSFFMap
-from ..matching import many_to_one_count, match_descriptors
 from ..progress import progress
-from ..refinement import MAX_POINTS, refine_correspondences
+from ..query.match import many_to_one_count, match_descriptors
+from ..query.refine import refine_correspondences
 from ..views import working_size
 from .mapreduce import make_executor
 
@@ -59,83 +58,6 @@ REFINE_MIN_TRIALS = 100
 """RANSAC trials of a refinement round: its correspondences are mostly inliers, so few trials reach the confidence."""
 REFINE_MIN_INLIERS = 50
 """A refinement round whose pose has fewer inliers is dropped (the pose before it is kept)."""
-
-
-@dataclass(frozen=True)
-class LocalizerConfig:
-    """Query-side settings: STDLoc's for matching and the first pose (see REFERENCE.md), then the refinement,
-    then the confidence gate.
-
-    ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
-    resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
-    ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
-    A pose the gate does not pass is a failure with reason ``low_confidence`` (thresholds measured by
-    ``benchmarks/confidence_gate.py``, docs/RESULTS.md); the refinement's thresholds apply only when it ran.
-    Each field's ``metadata["help"]`` is the help of its ``gsff localize`` flag (``cli.options``).
-    """
-
-    num_keypoints: int = field(default=2048, metadata={"help": "query keypoints"})
-    match_threshold: float = field(default=0.0, metadata={"help": "minimum cosine of a match, in [-1, 1]"})
-    mutual: bool = field(default=False, metadata={"help": "keep mutual nearest neighbours only"})
-    ransac_max_error: float = field(default=12.0, metadata={"help": "RANSAC threshold in px at a 640 px longest edge"})
-    min_trials: int = field(default=1000, metadata={"help": "least RANSAC trials"})
-    max_trials: int = field(default=100000, metadata={"help": "most RANSAC trials"})
-    confidence: float = field(default=0.99999, metadata={"help": "RANSAC confidence, in (0, 1)"})
-    seed: int = field(default=0, metadata={"help": "RANSAC seed"})
-    refine_iterations: int = field(default=2, metadata={
-        "help": "rounds of dense refinement after the first pose (0: none; needs an extractor with dense "
-                "descriptors, DISK)"})
-    refine_radius: int = field(default=2, metadata={"help": "refinement window radius, px"})
-    refine_min_score: float = field(default=0.75, metadata={"help": "least cosine of a refined point"})
-    refine_max_error: float = field(default=2.0, metadata={
-        "help": "refinement RANSAC threshold in px at a 640 px longest edge"})
-    refine_max_points: int = field(default=MAX_POINTS, metadata={
-        "help": "most map points in view a refinement round looks for, spread over the image"})
-    precision: str = field(default="auto", metadata={
-        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: extraction "
-                "2.3x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
-        "choices": PRECISIONS})
-    confidence_gate: bool = field(default=True, metadata={
-        "help": "judge every pose by the thresholds below (--no-confidence-gate: every pose PnP finds is returned)"})
-    min_inliers: int = field(default=70, metadata={"help": "gate: fewest RANSAC inliers of the first pose"})
-    min_inlier_ratio: float = field(default=0.04, metadata={"help": "gate: fewest inliers of the first pose per match"})
-    min_refined_inliers: int = field(default=0, metadata={
-        "help": "gate: fewest inliers of the refined pose (a refinement that gave no pose counts 0)"})
-    max_refine_rotation_deg: float = field(default=5.0, metadata={
-        "help": "gate: largest rotation (deg) from the first pose to the refined one"})
-    max_refine_shift: float = field(default=0.1, metadata={
-        "help": "gate: largest camera-centre move from the first pose to the refined one, per median inlier depth"})
-
-    def __post_init__(self) -> None:
-        check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
-                              "refine_radius": 1, "refine_max_points": 1, "seed": None, "min_inliers": 0,
-                              "min_refined_inliers": 0})
-        if self.max_trials < self.min_trials:
-            raise InvalidConfigError(f"max_trials = {self.max_trials} is below min_trials = {self.min_trials}")
-        for name in ("match_threshold", "refine_min_score"):
-            check_number(self, name, -1.0, 1.0, "a cosine in [-1, 1]")
-        for name in ("ransac_max_error", "refine_max_error", "max_refine_rotation_deg", "max_refine_shift"):
-            check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
-        check_number(self, "min_inlier_ratio", 0.0, 1.0, "a share in [0, 1]")
-        if not 0 < self.confidence < 1:
-            raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
-
-    @staticmethod
-    def preset(name: str, **overrides) -> LocalizerConfig:
-        """A preset of ``LOCALIZER_PRESETS`` with some fields replaced (None values ignored)."""
-        if name not in LOCALIZER_PRESETS:
-            raise ValueError(f"unknown localizer preset {name!r}; choose one of {sorted(LOCALIZER_PRESETS)}")
-        settings = {**LOCALIZER_PRESETS[name], **{k: v for k, v in overrides.items() if v is not None}}
-        return LocalizerConfig(**settings)
-
-
-LOCALIZER_PRESETS: dict[str, dict] = {
-    "default": {},
-    "sparse": {"refine_iterations": 0},
-    "fast": {"match_threshold": 0.5, "min_trials": 100, "max_trials": 1000, "refine_iterations": 0},
-}
-"""``default``: STDLoc's accurate setting, then 2 rounds of dense refinement; ``sparse``: the same without
-refinement (STDLoc's sparse stage alone); ``fast``: threshold 0.5, 100..1000 RANSAC trials, no refinement."""
 
 
 @dataclass

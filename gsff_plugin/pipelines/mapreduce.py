@@ -24,14 +24,14 @@ import torch
 
 from .. import logger
 from ..adapters import load_image
-from ..aggregation import WeightSets, aggregate_weights, merge_weight_sets
+from ..build.aggregate import WeightSets, aggregate_weights, merge_weight_sets
+from ..build.refine_points import Pairs, WindowCache, WindowPart
+from ..build.register import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
 from ..devices import resolve_device
 from ..errors import InvalidConfigError
 from ..executors import FAN_IN, Executor, view_chunks
 from ..features import get_extractor
 from ..gaussians import Gaussians
-from ..point_refinement import Pairs, WindowCache, WindowPart
-from ..registration import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
 from ..views import View
 
 

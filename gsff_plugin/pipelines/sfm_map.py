@@ -24,8 +24,8 @@ from ..config import check_integers
 from ..errors import InvalidConfigError
 from ..features import Extractor, Keypoints
 from ..gsff_map import GSFFMap, Observations
-from ..matching import match_descriptors
 from ..progress import progress
+from ..query.match import match_descriptors
 from ..views import View
 
 

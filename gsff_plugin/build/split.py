@@ -13,8 +13,8 @@ import math
 
 import torch
 
-from .errors import InvalidConfigError
-from .gaussians import Gaussians
+from ..errors import InvalidConfigError
+from ..gaussians import Gaussians
 
 SIDE_WEIGHT = 1.0 / 6.0
 CENTRE_WEIGHT = 2.0 / 3.0

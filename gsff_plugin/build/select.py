@@ -14,13 +14,13 @@ from dataclasses import dataclass
 
 import torch
 
-from . import logger
-from .aggregation import WeightSets, aggregate_weights, parent_scores
-from .config import BuildConfig
-from .errors import FrameMismatchError
-from .gaussians import Gaussians
-from .splitting import split_gaussians
-from .views import View
+from .. import logger
+from .aggregate import WeightSets, aggregate_weights, parent_scores
+from ..config import BuildConfig
+from ..errors import FrameMismatchError
+from ..gaussians import Gaussians
+from .split import split_gaussians
+from ..views import View
 
 AggregateFn = Callable[..., WeightSets]
 """(gaussians, views, tau=..., backend=...) -> the weight sets of the Gaussians over the views."""

@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import torch
 
-from . import raster
-from .gaussians import Gaussians
-from .progress import progress
-from .raster import ViewHits
-from .views import View
+from .. import raster
+from ..gaussians import Gaussians
+from ..progress import progress
+from ..raster import ViewHits
+from ..views import View
 
 INT32_MAX = 2**31 - 1
 

@@ -9,7 +9,7 @@ Where the feature is sampled (``sample_at``): "argmax" is the paper's pixel j*; 
 sub-pixel projection of the Gaussian's centre (the 3D point the map stores), with the same views and
 coefficients. The argmax pixel lies up to a few pixels off that projection (on ``snowmiku_colmap``: median
 0.7 px, 90th percentile 2.5 px), so "centre" describes the image where the map point is; the localizer's
-refinement (``localize.LocalizerConfig.refine_iterations``) relies on that.
+refinement (``config.LocalizerConfig.refine_iterations``) relies on that.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .aggregation import WeightSets
-from .errors import InputFileError
-from .features.base import sample_dense
-from .progress import progress
-from .views import View, project_to_view
+from .aggregate import WeightSets
+from ..errors import InputFileError
+from ..features.base import sample_dense
+from ..progress import progress
+from ..views import View, project_to_view
 
 DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""

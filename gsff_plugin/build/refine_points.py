@@ -54,12 +54,12 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .aggregation import WeightSets
-from .errors import ExtractorError
-from .progress import progress
-from .refinement import window_corners, window_peaks
-from .registration import DenseHook, softmax_weights
-from .views import View, project_to_view
+from .aggregate import WeightSets
+from ..errors import ExtractorError
+from ..progress import progress
+from ..query.refine import window_corners, window_peaks
+from .register import DenseHook, softmax_weights
+from ..views import View, project_to_view
 
 CHUNK_POINTS = 4096
 """Points whose windows are gathered or scored at once: ``CHUNK_POINTS * (2 radius + 1)^2 * D`` floats."""
