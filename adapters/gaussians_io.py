@@ -8,6 +8,7 @@ from gsff_plugin.errors import InputFileError
 from gsff_plugin.gaussians import Gaussians
 
 from .gsplat import read_gsplat
+from .input_files import regular_file
 from .nerfstudio import find_dataparser_transforms, missing_transforms_error, read_nerfstudio
 from .ply import gaussians_from_ply, is_nerfstudio_ply, read_ply_data
 
@@ -17,9 +18,7 @@ _EXPECTED = "an Inria/nerfstudio 3DGS PLY or a gsplat checkpoint (torch.save of 
 
 def sniff_format(path: str | Path) -> str:
     """ "ply" or "torch" from the first bytes (PLY magic; torch zip archive or legacy pickle)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"{path}: no such file; expected {_EXPECTED}")
+    path = regular_file(path, _EXPECTED)
     with path.open("rb") as stream:
         head = stream.read(8)
     if head.startswith((b"ply\n", b"ply\r\n")):

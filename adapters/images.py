@@ -10,6 +10,8 @@ COLMAP at +0.5: the matrices handed to OpenCV have their principal point moved b
 from __future__ import annotations
 
 import functools
+import os
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -19,12 +21,58 @@ import numpy as np
 import PIL.Image
 import torch
 
-from gsff_plugin.errors import InputFileError
+from gsff_plugin.errors import InputFileError, InvalidConfigError
 from gsff_plugin.progress import progress
 from gsff_plugin.views import View
 
+from .input_files import regular_file
+
 PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 """The IEND chunk every complete PNG ends with."""
+MAX_PIXELS = 100_000_000
+"""Most pixels (width x height) of an image that is decoded; ``GSFF_MAX_IMAGE_PIXELS`` raises or lowers it."""
+MAX_PIXELS_VARIABLE = "GSFF_MAX_IMAGE_PIXELS"
+
+
+def max_pixels() -> int:
+    """The pixel limit of decoded images: ``$GSFF_MAX_IMAGE_PIXELS`` if set (an integer >= 1), else MAX_PIXELS."""
+    text = os.environ.get(MAX_PIXELS_VARIABLE)
+    if text is None:
+        return MAX_PIXELS
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise InvalidConfigError(f"{MAX_PIXELS_VARIABLE}={text!r} must be an integer >= 1 (pixels)")
+    return value
+
+
+def _header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) from the file's header (Pillow, nothing decoded), or None for a file Pillow cannot
+    identify. Pillow refuses by itself a header of more than twice ``PIL.Image.MAX_IMAGE_PIXELS`` pixels (about
+    179 M): that is an InputFileError too, whatever ``max_pixels()`` says."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(path) as image:
+                return image.size
+    except PIL.UnidentifiedImageError:
+        return None
+    except PIL.Image.DecompressionBombError as error:
+        raise InputFileError(f"{path}: {error}; not decoded") from None
+    except OSError as error:
+        raise InputFileError(f"{path}: cannot read the image ({error})") from None
+
+
+def check_pixels(path: Path, width: int, height: int) -> None:
+    """InputFileError when a ``width x height`` image is over the pixel limit (``max_pixels``)."""
+    limit = max_pixels()
+    if width * height > limit:
+        raise InputFileError(
+            f"{path}: {width}x{height} is {width * height / 1e6:.0f} M pixels, over the limit of {limit / 1e6:g} M; "
+            f"not decoded (set {MAX_PIXELS_VARIABLE} to a larger number of pixels to read it)"
+        )
 
 
 def truncation(data: bytes) -> str | None:
@@ -43,10 +91,15 @@ def truncation(data: bytes) -> str | None:
 def read_rgb(path: str | Path) -> np.ndarray:
     """(H,W,3) uint8 RGB of an image file as stored (EXIF orientation ignored, like COLMAP).
 
-    InputFileError for a missing, empty, truncated (``truncation``) or undecodable file.
+    InputFileError for a missing, empty, truncated (``truncation``) or undecodable file, one that is not a
+    regular file (``input_files.regular_file``), or one whose header gives more than ``max_pixels()`` pixels.
     """
+    path = regular_file(path, "an image file")
+    size = _header_size(path)
+    if size is not None:
+        check_pixels(path, *size)
     try:
-        data = Path(path).read_bytes()
+        data = path.read_bytes()
     except OSError as error:
         raise InputFileError(f"{path}: cannot read the image ({error.strerror})") from None
     reason = "an empty file" if not data else truncation(data)
@@ -63,15 +116,12 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 def image_size(path: str | Path) -> tuple[int, int]:
     """(width, height) of an image file as stored (EXIF orientation ignored), from its header (Pillow) without
-    decoding it; files Pillow cannot identify are decoded (``read_rgb``)."""
-    try:
-        with PIL.Image.open(path) as image:
-            return image.size
-    except PIL.UnidentifiedImageError:
+    decoding it; files Pillow cannot identify are decoded (``read_rgb``). The errors of ``read_rgb``."""
+    size = _header_size(regular_file(path, "an image file"))
+    if size is None:
         height, width = read_rgb(path).shape[:2]
         return width, height
-    except OSError as error:
-        raise InputFileError(f"{path}: cannot read the image ({error})") from error
+    return size
 
 
 def check_size(view: View, width: int, height: int) -> None:
