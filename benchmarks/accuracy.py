@@ -58,7 +58,7 @@ from gsff_plugin.config import BuildConfig, LocalizerConfig
 from gsff_plugin.features import PRECISIONS, Extractor, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
-from gsff_plugin.pipelines.localize import localize_image
+from gsff_plugin.pipelines.localize_image import localize_image
 from gsff_plugin.pipelines.sfm_map import SfMConfig, build_sfm_map
 
 ROWS = ("split", "split-refine", "plug", "proj-avg", "nn-upsampling", "sfm")

@@ -43,7 +43,9 @@ from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
-from gsff_plugin.pipelines.localize import LocalizationResult, doubts, localize_image
+from gsff_plugin.pipelines.localize_image import localize_image
+from gsff_plugin.query.gate import doubts
+from gsff_plugin.query.result import LocalizationResult
 
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "gsff-confidence-gate"
 SCENES = {

@@ -30,7 +30,7 @@ from gsff_plugin.eval.metrics import compute_errors
 
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import LocalizerConfig
-from gsff_plugin.pipelines.localize import localize_image
+from gsff_plugin.pipelines.localize_image import localize_image
 
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 

@@ -38,7 +38,7 @@ from real_scenes import read_scene
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.gsff_map import GSFFMap
-from gsff_plugin.pipelines.localize import localize_image
+from gsff_plugin.pipelines.localize_image import localize_image
 
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 

@@ -1,12 +1,13 @@
-"""Where the map-reduce stages of a build run: in this process (``LocalExecutor``) or on Ray (``RayExecutor`` in
-``gsff_plugin.pipelines.ray_backend``, made by ``pipelines.mapreduce.make_executor`` only when asked for: the
-default path never imports Ray).
+"""Where the map-reduce stages of a build and the queries of a batch run: in this process (``LocalExecutor``) or
+on Ray (``RayExecutor`` in ``gsff_plugin.pipelines.ray_backend``, made by its ``make_executor`` only when asked
+for: the default path never imports Ray).
 
 An executor runs ``fn(shared, item)`` for every item (a chunk of view ids) and reduces the partial results with
 ``merge(list_of_partials)`` in a fixed tree (groups of ``FAN_IN`` consecutive partials, level by level), so the
 result depends on the chunks only, never on which worker finished first; or hands the results out one at a
 time, in the items' order (``imap``: what the caller writes somewhere as they come, such as point refinement's
-windows).
+windows). ``actor_map`` is the same for work with a costly set-up (a loaded map): ``actor_class(*init_args)`` is
+made once per worker and its method called once per item.
 """
 
 from __future__ import annotations
@@ -37,6 +38,13 @@ class Executor(Protocol):
     def imap(self, fn: Callable[[Any, Any], T], items: Sequence, shared: Any) -> Iterator[T]:
         """``map``'s results one at a time, in the items' order, each dropped by the executor once handed out
         (the caller holds one result at a time, not all)."""
+        ...
+
+    def actor_map(self, actor_class: Callable[..., Any], init_args: tuple, method_name: str,
+                  items: Sequence[tuple]) -> Iterator:
+        """``getattr(actor, method_name)(*item)`` for every item (a tuple of the method's arguments), one at a
+        time in the items' order, where ``actor = actor_class(*init_args)`` is made once per worker (at most one
+        per item); what the method raises is raised here."""
         ...
 
 
@@ -75,3 +83,9 @@ class LocalExecutor:
 
     def map_reduce(self, fn, merge, items, shared):
         return tree_reduce(merge, self.map(fn, items, shared))
+
+    def actor_map(self, actor_class, init_args, method_name, items):
+        """One actor, made before the first item is handed out."""
+        method = getattr(actor_class(*init_args), method_name)
+        for item in progress(items, desc=method_name, total=len(items), unit="call"):
+            yield method(*item)

@@ -18,19 +18,14 @@ import pytest
 import torch
 from gsff_plugin.eval.metrics import compute_errors
 
+from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.errors import MapFormatError
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap, Observations
-from gsff_plugin.pipelines.localize import (
-    LOW_CONFIDENCE,
-    LocalizationResult,
-    LocalizerConfig,
-    _refine,
-    localize,
-    localize_image,
-    pose_change,
-    stats_paths,
-)
+from gsff_plugin.pipelines.localize import localize, stats_paths
+from gsff_plugin.pipelines.localize_image import localize_image, refine_pose
+from gsff_plugin.query.gate import LOW_CONFIDENCE, pose_change
+from gsff_plugin.query.result import LocalizationResult
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +114,7 @@ def test_dense_refinement_brings_a_perturbed_pose_back(scene, geometric_map):
         perturbed[:3, 3] += [0.0015, -0.002, 0.0]
         result = LocalizationResult(name=view.name, success=True, cam_from_world=perturbed)
         start_t, start_r = errors_of(view, result)
-        _refine(result, own_map, keypoints.dense, descriptors, pinhole_camera(view), LocalizerConfig())
+        refine_pose(result, own_map, keypoints.dense, descriptors, pinhole_camera(view), LocalizerConfig())
         t_err, r_err = errors_of(view, result)
         assert result.num_refined_inliers >= 50 and result.num_refined >= result.num_refined_inliers
         assert t_err < 0.001 and r_err < 0.01, (view.name, start_t, start_r, t_err, r_err)

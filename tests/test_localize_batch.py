@@ -21,7 +21,8 @@ import gsff_plugin.pipelines.localize as localize_module
 from gsff_plugin import logger
 from gsff_plugin.cli import main
 from gsff_plugin.errors import InputFileError, MapFormatError, OutputExistsError
-from gsff_plugin.pipelines.localize import LocalizationResult, localize, stats_paths
+from gsff_plugin.pipelines.localize import localize, stats_paths
+from gsff_plugin.query.result import LocalizationResult
 
 WIDTH, HEIGHT = 64, 48
 
@@ -59,7 +60,7 @@ def calls(monkeypatch):
     record = []
     record_action = {}
 
-    def fake(gsff_map, image, cam, config=None, name="", device="cpu"):
+    def fake(gsff_map, image, cam, config=None, name="", device="auto"):
         record.append(name)
         action = record_action.get(name)
         if action is not None:

@@ -39,7 +39,8 @@ from ..features.base import MIN_IMAGE_SIZE
 from ..gaussians import Gaussians
 from ..gsff_map import GSFFMap, Observations
 from ..views import View
-from .mapreduce import Aggregator, WindowFiller, make_executor, register_descriptors_on
+from .mapreduce import Aggregator, WindowFiller, register_descriptors_on
+from .ray_backend import make_executor
 
 SMALL_MAP_SHARE = 0.05
 """A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why. Measured
@@ -194,7 +195,7 @@ def build_map(
     Every input and the output are checked before any heavy work (``check_inputs``); ``overwrite`` replaces
     only a previous map folder (one holding ``build.json``), never an input or anything else.
     ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
-    stages as Ray tasks (``mapreduce.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
+    stages as Ray tasks (``ray_backend.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
     map is the single-process one (descriptors within float32 rounding).
     """
     start = time.perf_counter()

@@ -35,7 +35,7 @@ from gsff_plugin.eval import metrics, report
 from gsff_plugin.executors import LocalExecutor
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import localize
-from gsff_plugin.pipelines.mapreduce import make_executor
+from gsff_plugin.pipelines.ray_backend import make_executor
 
 MODEL_DIR = "model_train"
 QUERY_LIST = "query_list_with_intrinsics.txt"
@@ -293,7 +293,7 @@ def run_scenes(
 ) -> dict:
     """Run every prepared scene (:func:`evaluate_scene`) and write ``benchmark.md``, ``benchmark.json`` and
     ``benchmark_errors.csv`` under ``outputs``; prints the tables. Every 3DGS path is checked before any build.
-    ``workers`` / ``ray_address``: the scenes run as Ray tasks, one per GPU or CPU (``mapreduce.make_executor``),
+    ``workers`` / ``ray_address``: the scenes run as Ray tasks, one per GPU or CPU (``ray_backend.make_executor``),
     each scene's build and localization in its task's process; the outputs are the single-process run's.
 
     Returns the JSON report: ``dataset``, ``method``, ``label``, ``build_overrides``, ``localizer``, ``scenes``

@@ -28,7 +28,6 @@ from ..build.aggregate import WeightSets, aggregate_weights, merge_weight_sets
 from ..build.refine_points import Pairs, WindowCache, WindowPart
 from ..build.register import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
 from ..devices import resolve_device
-from ..errors import InvalidConfigError
 from ..executors import FAN_IN, Executor, view_chunks
 from ..features import get_extractor
 from ..gaussians import Gaussians
@@ -164,16 +163,3 @@ class WindowFiller:
                         self.precision)
         for part in self.executor.imap(window_chunk, chunks, job):
             cache.write(part)
-
-
-def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:
-    """None (the plain single-process path) unless ``workers`` (a local Ray with that many CPU workers) or
-    ``ray_address`` (a running Ray cluster, or "auto") is given; then a ``ray_backend.RayExecutor`` (the only
-    place that imports Ray)."""
-    if workers is None and ray_address is None:
-        return None
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InvalidConfigError(f"workers = {workers!r} must be an integer >= 1 (--workers)")
-    from .ray_backend import RayExecutor
-
-    return RayExecutor(workers=workers, address=ray_address)

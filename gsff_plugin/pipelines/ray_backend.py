@@ -1,6 +1,7 @@
-"""The Ray backend (``pip install "gsff-plugin[distributed]"``): map-build chunks as Ray tasks and batch
-localization on Ray actors. Imported only when ``--workers`` or ``--ray-address`` is given
-(``mapreduce.make_executor``).
+"""The Ray backend (``pip install "gsff-plugin[distributed]"``): ``executors.Executor`` on Ray, with map-build
+chunks as Ray tasks and ``actor_map`` on Ray actors (what a batch of queries runs on). ``make_executor`` makes
+it only when ``--workers`` or ``--ray-address`` is given; Ray itself is imported only then (``import_ray``), so
+this module imports without Ray installed.
 
 Tasks get the job (Gaussians, weight sets, views) through the object store, put once per stage with
 ``ray.put``; a task asks for one GPU when the cluster has GPUs (else one CPU) and is retried ``max_retries``
@@ -12,13 +13,11 @@ the driver, in order, one at a time (point refinement's windows). docs/DISTRIBUT
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
-from pathlib import Path
 from typing import Any
 
-from ..errors import GSFFError
-from ..executors import FAN_IN, tree_reduce
+from ..errors import GSFFError, InvalidConfigError
+from ..executors import FAN_IN, Executor, tree_reduce
 from ..progress import progress
-from .localize import QueryLocalizer
 
 MAX_RETRIES = 3
 """Times a task whose worker died is run again (Ray's ``max_retries``); an actor is restarted as often."""
@@ -88,19 +87,31 @@ class RayExecutor:
         refs = self._submit(fn, items, shared)
         return self.ray.get(tree_reduce(lambda group: merge_task.remote(merge, *group), refs, FAN_IN))
 
-    def localize(self, map_dir: str | Path, images_dir: str | Path, queries: list, config, device: str) -> list:
-        """``QueryLocalizer.localize`` for every ``(name, camera)`` of ``queries`` on ``slots`` actors that each
-        load the map once; the results in the order of ``queries``."""
+    def actor_map(self, actor_class: Callable[..., Any], init_args: tuple, method_name: str,
+                  items: Sequence[tuple]) -> Iterator:
+        """``min(slots, len(items))`` actors of ``actor_class(*init_args)`` (each with ``options``' resources,
+        restarted and its calls retried ``max_retries`` times if it dies), the calls spread over them as they
+        free up; the results in the items' order. The actors are killed when the iteration ends or stops."""
         from ray.util import ActorPool
 
-        actor = self.ray.remote(QueryLocalizer).options(
+        actor = self.ray.remote(actor_class).options(
             num_cpus=1, num_gpus=self.num_gpus, max_restarts=self.max_retries, max_task_retries=self.max_retries
         )
-        actors = [actor.remote(str(map_dir), str(images_dir), config, device)
-                  for _ in range(min(self.slots, max(1, len(queries))))]
-        pool = ActorPool(actors)
-        results = pool.map(lambda a, query: a.localize.remote(*query), queries)
-        results = list(progress(results, desc="localize", total=len(queries), unit="query"))
-        for a in actors:
-            self.ray.kill(a)
-        return results
+        actors = [actor.remote(*init_args) for _ in range(min(self.slots, max(1, len(items))))]
+        try:
+            results = ActorPool(actors).map(lambda a, item: getattr(a, method_name).remote(*item), items)
+            yield from progress(results, desc=method_name, total=len(items), unit="call")
+        finally:
+            for a in actors:
+                self.ray.kill(a)
+
+
+def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:
+    """None (the plain single-process path) unless ``workers`` (a local Ray with that many CPU workers) or
+    ``ray_address`` (a running Ray cluster, or "auto") is given; then a ``RayExecutor`` (Ray imported then; a
+    GSFFError saying how to install it if it is missing). ``workers`` must be an integer >= 1."""
+    if workers is None and ray_address is None:
+        return None
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise InvalidConfigError(f"workers = {workers!r} must be an integer >= 1 (--workers)")
+    return RayExecutor(workers=workers, address=ray_address)
