@@ -130,7 +130,66 @@ def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scen
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", executor=executor), tiny_reference)
 
 
+def scaled_on_actors(executor):
+    """``executor.actor_map`` of an actor that scales by its init argument and counts its calls: the items and
+    the results ``(values * 2.5 + offset, actor's pid, its call count)``."""
+
+    class Scaler:
+        def __init__(self, factor):
+            self.factor, self.calls = factor, 0
+
+        def scale(self, values, offset):
+            self.calls += 1
+            return values * self.factor + offset, os.getpid(), self.calls
+
+    items = [(np.arange(n), float(n)) for n in (5, 1, 3, 0, 2)]
+    return items, list(executor.actor_map(Scaler, (2.5,), "scale", items))
+
+
+def test_local_actor_map_calls_one_actor_in_the_items_order():
+    items, results = scaled_on_actors(LocalExecutor())
+    assert [r[0].tolist() for r in results] == [[2.5 * v + offset for v in values] for values, offset in items]
+    assert [r[1:] for r in results] == [(os.getpid(), call) for call in range(1, 6)]
+
+
+def test_make_executor_without_ray_installed_is_one_line_saying_how_to_install_it():
+    """ray_backend (and the pipelines that import it) load without Ray; asking for workers says what to install."""
+    script = (
+        "import sys\nsys.modules['ray'] = None  # import ray raises ImportError\n"
+        "from gsff_plugin.errors import GSFFError\n"
+        "from gsff_plugin.pipelines import build, localize, ray_backend\n"
+        "assert ray_backend.make_executor() is None\n"
+        "try:\n    ray_backend.make_executor(workers=2)\nexcept GSFFError as error:\n    print(error)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=300)
+    assert out.stdout == ("--workers / --ray-address need Ray: pip install 'gsff-plugin[distributed]' (or pip "
+                          "install 'ray>=2.40')\n")
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
+def test_make_executor_refuses_a_worker_count_that_is_not_a_positive_integer(workers):
+    from gsff_plugin.errors import InvalidConfigError
+    from gsff_plugin.pipelines.ray_backend import make_executor
+
+    with pytest.raises(InvalidConfigError, match=r"^workers = .* must be an integer >= 1 \(--workers\)$"):
+        make_executor(workers=workers)
+
+
 # ----- Ray (skipped without the distributed extra; conftest's local_ray) -----
+
+
+def test_ray_actor_map_spreads_the_calls_over_the_slots_in_the_items_order(local_ray):
+    from gsff_plugin.pipelines.ray_backend import RayExecutor
+
+    executor = RayExecutor()
+    assert executor.slots == 2  # conftest's local Ray: 2 CPUs
+    items, results = scaled_on_actors(executor)
+    assert [r[0].tolist() for r in results] == [[2.5 * v + offset for v in values] for values, offset in items]
+    calls = {}
+    for _, pid, call in results:
+        assert pid != os.getpid() and call == calls.get(pid, 0) + 1  # each actor counts its own calls
+        calls[pid] = call
+    assert len(calls) <= 2 and sum(calls.values()) == len(items)
 
 
 def test_ray_map_returns_the_results_in_the_items_order(local_ray):

@@ -130,6 +130,63 @@ def test_query_at_twice_the_resolution_is_rescaled_not_misread(scene, geometric_
     assert t_err < 0.05 and r_err < 5.0
 
 
+def test_a_path_an_array_and_a_tensor_give_the_same_pose(scene, geometric_map, tmp_path):
+    """One query as a PNG file (str and Path), as the (H, W, 3) uint8 RGB array of its pixels (also as the
+    reversed view of a BGR array, as OpenCV's channels flipped give it) and as the (3, H, W) float tensor of
+    those pixels / 255: the same pose bit for bit, within 5 cm / 5 deg of the exact one (default device)."""
+    from gsff_plugin.adapters.synthetic_io import write_png
+
+    view, image = scene.query_views[1], scene.query_images[1]
+    pixels = (image.clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()  # as write_png rounds
+    path = tmp_path / "query.png"
+    write_png(path, image)  # PNG: lossless
+    bgr = np.ascontiguousarray(pixels[..., ::-1])
+    inputs = {"str": str(path), "Path": path, "array": pixels, "flipped BGR": bgr[..., ::-1],
+              "tensor": torch.from_numpy(pixels.copy()).permute(2, 0, 1).float() / 255}
+    poses = {}
+    for kind, given in inputs.items():
+        result = localize_image(geometric_map, given, pinhole_camera(view), name=view.name)
+        assert result.success, (kind, result.reason)
+        poses[kind] = result.cam_from_world
+    for kind, pose in poses.items():
+        np.testing.assert_array_equal(pose, poses["tensor"], err_msg=kind)
+    t_err, r_err = errors_of(view, result)
+    assert t_err < 0.05 and r_err < 5.0
+
+
+def test_each_unaccepted_image_is_one_line_naming_it(scene, geometric_map, tmp_path):
+    from gsff_plugin.errors import InputFileError
+
+    view = scene.query_views[0]
+    h, w = view.height, view.width
+    pixels = np.zeros((h, w, 3), np.uint8)
+    (tmp_path / "folder.png").mkdir()
+    accepted = ("give an image path, an (H, W, 3) uint8 RGB numpy array or a (3, H, W) float torch tensor in "
+                "[0, 1]")
+    cases = [
+        (pixels[..., 0], f"query image: a numpy array of shape ({h}, {w}) and dtype uint8; {accepted}"),
+        (pixels.astype(np.float32), f"query image: a numpy array of shape ({h}, {w}, 3) and dtype float32; {accepted}"),
+        (np.zeros((h, w, 4), np.uint8),
+         f"query image: a numpy array of shape ({h}, {w}, 4) and dtype uint8; {accepted}"),
+        (torch.zeros(3, h, w, dtype=torch.uint8),
+         f"query image: a tensor of shape (3, {h}, {w}) and dtype torch.uint8; {accepted}"),
+        (torch.zeros(h, w, 3), f"query image: a tensor of shape ({h}, {w}, 3) and dtype torch.float32; {accepted}"),
+        (torch.full((3, h, w), 255.0),
+         f"query image: a float tensor with values outside [0, 1] (or NaN); {accepted} (divide 8-bit values by 255)"),
+        (torch.full((3, h, w), math.nan),
+         f"query image: a float tensor with values outside [0, 1] (or NaN); {accepted} (divide 8-bit values by 255)"),
+        ([[0, 0, 0]], f"query image: a builtins.list; {accepted}"),
+        (tmp_path / "missing.png", f"{tmp_path / 'missing.png'}: cannot read the image (missing); check the path "
+                                   "(--images and the query name)"),
+        (str(tmp_path / "folder.png"), f"{tmp_path / 'folder.png'}: a folder, not an image; give an image file (or "
+                                       "list image files in the queries)"),
+    ]
+    for given, message in cases:
+        with pytest.raises(InputFileError) as error:
+            localize_image(geometric_map, given, pinhole_camera(view))
+        assert str(error.value) == message
+
+
 def test_image_and_camera_sizes_must_agree(scene, geometric_map):
     from gsff_plugin.errors import GSFFError
 

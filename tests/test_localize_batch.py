@@ -57,11 +57,12 @@ def map_dir(tmp_path_factory):
 @pytest.fixture
 def calls(monkeypatch):
     """Replace the per-query localizer: each call is recorded; behaviour per name in ``calls.action``."""
-    record = []
+    record, configs = [], []
     record_action = {}
 
     def fake(gsff_map, image, cam, config=None, name="", device="auto"):
         record.append(name)
+        configs.append(config)
         action = record_action.get(name)
         if action is not None:
             action()
@@ -69,7 +70,7 @@ def calls(monkeypatch):
         return LocalizationResult(name=name, success=True, cam_from_world=known_pose(name), num_inliers=99)
 
     monkeypatch.setattr(localize_module, "localize_image", fake)
-    fake.names, fake.action = record, record_action
+    fake.names, fake.action, fake.configs = record, record_action, configs
     return fake
 
 
@@ -260,3 +261,24 @@ def test_the_gate_can_be_turned_off_from_the_cli(tmp_path, map_dir, monkeypatch)
     main(base)
     main([*base, "--no-confidence-gate"])
     assert [config.confidence_gate for config in seen] == [True, False]
+
+
+def test_hloc_style_main_runs_a_named_conf_and_returns_the_results_path(tmp_path, map_dir, calls):
+    from gsff_plugin.config import LocalizerConfig
+    from gsff_plugin.errors import InvalidConfigError
+
+    confs = localize_module.confs
+    assert set(confs) == {"default", "sparse", "fast"} and all(type(conf) is dict for conf in confs.values())
+    assert confs["sparse"]["refine_iterations"] == 0 and confs["fast"]["match_threshold"] == 0.5
+    names = ["a.png", "bb.png"]
+    queries, images = scene(tmp_path, names)
+    for label, conf, expected in [("fast", confs["fast"], LocalizerConfig.preset("fast")),
+                                  ("partial", {"num_keypoints": 512}, LocalizerConfig(num_keypoints=512))]:
+        out = tmp_path / label / "results.txt"
+        out.parent.mkdir()
+        calls.configs.clear()
+        assert localize_module.main(conf, map_dir, queries, images, out) == out
+        assert calls.configs == [expected] * len(names)
+        assert_poses(out, names)
+    with pytest.raises(InvalidConfigError, match=r"^conf: unknown LocalizerConfig field\(s\) num_keypoint, tau; "):
+        localize_module.main({"num_keypoint": 1, "tau": 0.5}, map_dir, queries, images, tmp_path / "r.txt")

@@ -52,7 +52,7 @@ def main(conf: dict[str, Any], map_dir: str | Path, queries: str | Path, images_
     unknown = sorted(set(conf) - fields)
     if unknown:
         raise InvalidConfigError(f"conf: unknown LocalizerConfig field(s) {', '.join(unknown)}; use fields of "
-                                 f"LocalizerConfig, such as those of gsff_plugin.pipelines.localize.confs['default']")
+                                 "LocalizerConfig, such as those of gsff_plugin.pipelines.localize.confs['default']")
     localize(map_dir, queries, images_dir, results, LocalizerConfig(**conf), device, workers, ray_address)
     return Path(results)
 
