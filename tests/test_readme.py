@@ -1,0 +1,77 @@
+"""README.md's "Python" section runs as written: its bash block (``gsff synth`` of the tiny scene) and its Python
+block, in a fresh folder; the poses are checked against the scene's exact ground truth. And ``dir(gsff_plugin)``
+lists the public API the README points to."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gsff_plugin.adapters import read_results
+from gsff_plugin.eval.metrics import compute_errors
+
+import gsff_plugin
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def section_blocks(title: str) -> dict[str, list[str]]:
+    """The fenced code blocks of the README section ``## title``, by language, in order."""
+    text = README.read_text()
+    match = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, flags=re.MULTILINE | re.DOTALL)
+    assert match, f"README.md has no section '## {title}'"
+    blocks: dict[str, list[str]] = {}
+    for language, code in re.findall(r"^```(\w+)\n(.*?)^```$", match.group(1), flags=re.MULTILINE | re.DOTALL):
+        blocks.setdefault(language, []).append(code)
+    return blocks
+
+
+def test_the_python_section_is_one_shell_and_one_python_block():
+    blocks = section_blocks("Python")
+    assert [len(blocks.get(language, [])) for language in ("bash", "python")] == [1, 1]
+    assert "gsff synth --out scene --preset tiny" in blocks["bash"][0]
+
+
+@pytest.mark.slow
+def test_the_python_section_runs_as_written_and_localizes_the_scene(tmp_path, monkeypatch):
+    blocks = section_blocks("Python")
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "GSFF_QUIET": "1"}
+    subprocess.run(["bash", "-euo", "pipefail", "-c", blocks["bash"][0]], cwd=tmp_path, env=env, check=True,
+                   timeout=600)
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(blocks["python"][0], str(README), "exec"), namespace)  # noqa: S102  (the README's code, as written)
+
+    gt = read_results(tmp_path / "scene" / "queries_gt.txt")
+    result, name = namespace["result"], namespace["name"]
+    assert result.success, result.reason
+    errors = compute_errors({name: gt[name]}, {name: result.cam_from_world})
+    # measured 0.0078 scene units / 0.13 deg on this 320x240 scene
+    assert errors.t_err[0] < 0.02 and errors.r_err[0] < 0.5, (errors.t_err, errors.r_err)
+
+    assert namespace["results"] == Path("outputs/results.txt")
+    poses = read_results(tmp_path / "outputs" / "results.txt")
+    # The batch localizes the same image with the same settings: the same pose (to the results' text round trip).
+    np.testing.assert_allclose(poses[name], result.cam_from_world, rtol=0, atol=1e-12)
+    # 3 of the 4 queries pass the confidence gate (query 2 sees too little of the map: 15 inliers < 70).
+    assert sorted(poses) == ["query/0000.png", "query/0001.png", "query/0003.png"]
+    errors = compute_errors({n: gt[n] for n in poses}, poses)  # measured at most 0.049 units / 1.95 deg (query 1)
+    assert np.all(errors.t_err < 0.06) and np.all(errors.r_err < 3.0), (errors.t_err, errors.r_err)
+
+
+def test_dir_lists_the_public_api():
+    """In a fresh interpreter (nothing imported yet): every name of ``__all__`` and the module's own names."""
+    script = "import gsff_plugin; print(' '.join(dir(gsff_plugin)))"
+    listed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True,
+                            timeout=300).stdout.split()
+    assert set(gsff_plugin.__all__) <= set(listed)
+    assert {"logger", "__version__", "__all__"} <= set(listed) and listed == sorted(listed)
+    assert {"build_map", "localize", "localize_image", "read_map", "LocalizerConfig"} <= set(gsff_plugin.__all__)
+    used = set(re.findall(r"gsff_plugin\.(\w+)\(", section_blocks("Python")["python"][0]))
+    assert used == {"build_map", "read_map", "localize_image"} and used <= set(listed)
