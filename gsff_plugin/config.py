@@ -192,8 +192,8 @@ class LocalizerConfig:
     ``ransac_max_error`` and ``refine_max_error`` are in px at a 640 px longest edge (scaled with the working
     resolution). ``refine_iterations`` rounds of dense refinement (0: none), each searching a window of radius
     ``refine_radius`` px around the projections and keeping points whose best cosine is > ``refine_min_score``.
-    A pose the gate does not pass is a failure with reason ``low_confidence`` (thresholds measured by
-    ``benchmarks/confidence_gate.py``, docs/RESULTS.md); the refinement's thresholds apply only when it ran.
+    A pose the gate (``query.gate``) does not pass is a failure with reason ``low_confidence`` (thresholds chosen
+    with ``benchmarks/confidence_gate.py``, docs/RESULTS.md); the refinement's thresholds apply only when it ran.
     Each field's ``metadata["help"]`` is the help of its ``gsff localize`` flag (``cli.options``).
     """
 
@@ -215,8 +215,8 @@ class LocalizerConfig:
     refine_max_points: int = field(default=MAX_POINTS, metadata={
         "help": "most map points in view a refinement round looks for, spread over the image"})
     precision: str = field(default="auto", metadata={
-        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: extraction "
-                "2.3x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX, else "
+                "float32; speed and accuracy of each: docs/THROUGHPUT.md)",
         "choices": PRECISIONS})
     confidence_gate: bool = field(default=True, metadata={
         "help": "judge every pose by the thresholds below (--no-confidence-gate: every pose PnP finds is returned)"})

@@ -5,7 +5,7 @@ Under a pose, every map point that projects into the query image is looked for i
 largest cosine with the point's map descriptor. A point is kept when that cosine is > ``min_score`` and the
 best pixel is not on the window's border (a maximum the window cuts off is no local maximum); its 2D location
 is then that pixel centre moved by a parabola fit through the scores of its neighbours, along x and along y
-(at most half a pixel each way). The kept pairs go to PnP again (``localize.localize_image``).
+(at most half a pixel each way). The kept pairs go to PnP again (``pipelines.localize_image``).
 
 A round looks for at most ``max_points`` of the points in view (``spread_points``: the image's ``CELL``-pixel
 cells take turns), so that a map of a million points costs what one of ``MAX_POINTS`` does and keeps its
