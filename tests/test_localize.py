@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 
 import numpy as np
 import pycolmap
@@ -176,11 +177,11 @@ def test_each_unaccepted_image_is_one_line_naming_it(scene, geometric_map, tmp_p
         (torch.full((3, h, w), math.nan),
          f"query image: a float tensor with values outside [0, 1] (or NaN); {accepted} (divide 8-bit values by 255)"),
         ([[0, 0, 0]], f"query image: a builtins.list; {accepted}"),
-        (tmp_path / "missing.png", f"{tmp_path / 'missing.png'}: cannot read the image (missing); check the path "
-                                   "(--images and the query name)"),
-        (str(tmp_path / "folder.png"), f"{tmp_path / 'folder.png'}: a folder, not an image; give an image file (or "
-                                       "list image files in the queries)"),
+        (tmp_path / "missing.png", f"{tmp_path / 'missing.png'}: no such file; expected an image file"),
+        (str(tmp_path / "folder.png"), f"{tmp_path / 'folder.png'}: a folder, not an image file"),
+        (tmp_path / "pipe.png", f"{tmp_path / 'pipe.png'}: a named pipe, not an image file"),
     ]
+    os.mkfifo(tmp_path / "pipe.png")  # read, it would block the query
     for given, message in cases:
         with pytest.raises(InputFileError) as error:
             localize_image(geometric_map, given, pinhole_camera(view))
@@ -226,7 +227,7 @@ def test_batch_records_failures_and_keeps_going(scene, geometric_map, tmp_path):
     records = [json.loads(line) for line in stats_path.read_text().splitlines()]
     assert [r["name"] for r in records] == [name for name, _ in queries]
     missing = records[-1]
-    assert not missing["success"] and "cannot read the image" in missing["reason"]
+    assert not missing["success"] and "no such file" in missing["reason"]
     summary = json.loads(summary_path.read_text())
     assert summary["num_queries"] == len(queries) and summary["num_localized"] == len(scene.query_views)
     assert summary["failed"] == {"query/missing.png": missing["reason"]}

@@ -178,7 +178,7 @@ def test_every_dropped_query_has_a_warning_and_a_stats_line(tmp_path, map_dir, c
     assert_poses(out, ["a.png", "e.png"])
     reasons = {r["name"]: r["reason"] for r in stats_of(out) if not r["success"]}
     assert list(reasons) == names[1:5]
-    for name, words in [("missing.png", "missing"), ("empty.png", "empty file"), ("cut.jpg", "truncated JPEG"),
+    for name, words in [("missing.png", "no such file"), ("empty.png", "empty file"), ("cut.jpg", "truncated JPEG"),
                         ("folder.png", "a folder, not an image")]:
         assert words in reasons[name] and str(images / name) in reasons[name]
         assert sum(f"query {name} not localized" in r.getMessage() for r in caplog.records) == 1

@@ -46,16 +46,10 @@ ACCEPTED = "an image path, an (H, W, 3) uint8 RGB numpy array or a (3, H, W) flo
 def query_image(image: str | Path | np.ndarray | torch.Tensor) -> torch.Tensor:
     """(3,H,W) float RGB in [0, 1] of a query image given as a path (str or Path: the file as stored, no resize),
     an (H,W,3) uint8 RGB array or a (3,H,W) floating tensor in [0, 1] (returned as it is). Anything else, and a
-    missing, empty or truncated file or a folder, is an InputFileError naming what was given."""
+    file ``adapters.images.read_rgb`` refuses (missing, not a regular file, empty, truncated, over the pixel
+    limit), is an InputFileError naming what was given."""
     if isinstance(image, str | Path):
-        path = Path(image)
-        if path.is_dir():
-            raise InputFileError(f"{path}: a folder, not an image; give an image file (or list image files in the "
-                                 "queries)")
-        if not path.is_file():
-            raise InputFileError(f"{path}: cannot read the image (missing); check the path (--images and the query "
-                                 "name)")
-        return read_image(path)  # finds empty and truncated files (adapters.images.read_rgb)
+        return read_image(image)  # a missing, special, empty, truncated or oversized file: adapters.images.read_rgb
     if isinstance(image, np.ndarray):
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise InputFileError(f"query image: a numpy array of shape {image.shape} and dtype {image.dtype}; "
