@@ -1,15 +1,20 @@
-"""Checks of an output path before any work: a build, a demo or a synthetic scene fails in seconds, not after.
+"""Checks of output paths before any work: a build, a localization, a demo, a dataset run or a synthetic scene
+fails in seconds, not after.
 
-``check_output`` refuses (with the reason and the fix): a dangling symbolic link; a path under a regular file;
-a parent that cannot be made or written; a name (or its temporary, ``atomic.temporary_name``) longer than the
-file system allows; a path that is, lies inside or holds one of the run's inputs; an existing path unless
+``check_outputs_apart`` is the one check that an output is not an input: no output is, holds or replaces an input
+(a file of an input folder), an output folder written whole does not lie inside an input folder, and no two
+outputs are one file; its refusals are OutputPathError naming both settings and the fix.
+
+``check_output`` checks an output folder (a map, a demo, a synthetic scene): besides ``check_outputs_apart`` it
+refuses a dangling symbolic link; a path under a regular file; a parent that cannot be made or written; a name (or
+its temporary, ``atomic.temporary_name``) longer than the file system allows; an existing path unless
 ``overwrite``, and with ``overwrite`` anything but an empty folder or a previous output of the same command
 (recognised by its marker file, e.g. a map folder's ``build.json``). Leftover temporaries of a killed earlier
 write are dealt with (``atomic.sweep_temporaries``).
 
-``check_outputs`` does the same for output files named by settings (``gsff eval --json``, a dataset pipeline's
-``benchmark.md``): none may replace an input, an existing file directly in an input folder, or another output,
-and each must be writable as a file (``check_output_file``); those refusals are InvalidConfigError.
+``check_output_files`` does the same for output files (``gsff localize --out`` and its statistics, ``gsff eval
+--json``, a dataset pipeline's ``benchmark.md``): ``check_outputs_apart``, then each must be writable as a file
+(``check_output_file``, InvalidConfigError).
 """
 
 from __future__ import annotations
@@ -62,25 +67,51 @@ def _check_writable(folder: Path, path: Path, option: str) -> None:
         ) from None
 
 
-def _check_inputs(path: Path, inputs: Iterable[tuple[str, str | Path]], option: str) -> None:
-    """OutputPathError when ``path`` (resolved: links followed) is, lies inside or holds one of ``inputs``."""
-    resolved = path.resolve()
-    for label, value in inputs:
-        if value is None:
-            continue
-        source = Path(value).resolve()
-        if resolved == source:
-            relation = "is"
-        elif source in resolved.parents:
-            relation = "lies inside"
-        elif resolved in source.parents:
-            relation = "holds"
-        else:
-            continue
-        raise OutputPathError(
-            f"{option} {path} {relation} the {label} {value}; an output never replaces or mixes with an "
-            f"input: choose an {option} outside the inputs"
-        )
+def _relation(output: Path, source: Path, folder: bool) -> str | None:
+    """How ``output`` (resolved) stands to the input ``source`` (resolved), in words, when that is a refusal:
+    "is" (also the same file by identity: a hard link), "holds", "would replace a file of" (an existing path
+    under an input folder) or, for an output ``folder`` written whole, "lies inside"; else None."""
+    if output == source or (output.exists() and source.exists() and os.path.samefile(output, source)):
+        return "is"
+    if output in source.parents:
+        return "holds"
+    if source in output.parents:
+        if folder:
+            return "lies inside"
+        if os.path.lexists(output):
+            return "would replace a file of"
+    return None
+
+
+def check_outputs_apart(
+    outputs: Iterable[tuple[str, str | Path]],
+    inputs: Iterable[tuple[str, str | Path | None]],
+    folders: bool = False,
+) -> None:
+    """OutputPathError when an output would replace or mix with an input (see the module docstring).
+
+    ``outputs`` and ``inputs`` are ``(setting, path)`` pairs, e.g. ``("--out", path)`` and ``("3DGS file
+    (--gaussians)", path)``; inputs that are None are skipped. Paths are compared resolved (links and ``..``
+    followed). ``folders``: the outputs are folders written whole (a map folder), which may not lie inside an input
+    folder either; output files may, unless they would replace a file there.
+    """
+    inputs = [(label, Path(value), Path(value).resolve()) for label, value in inputs if value is not None]
+    named: list[tuple[str, Path, Path]] = []
+    for option, out in outputs:
+        out = Path(out)
+        resolved = out.resolve()
+        for other_option, other, other_resolved in named:
+            if _relation(resolved, other_resolved, folders) == "is":
+                raise OutputPathError(f"{option} {out} is also {other_option} {other}; give the outputs different "
+                                      "names")
+        for label, value, source in inputs:
+            relation = _relation(resolved, source, folders)
+            if relation is not None:
+                raise OutputPathError(
+                    f"{option} {out} {relation} the {label} {value}; an output never replaces or mixes with an "
+                    f"input: choose an {option} outside the inputs"
+                )
+        named.append((option, out, resolved))
 
 
 def check_output(
@@ -112,7 +143,7 @@ def check_output(
             f"{option} {path}: {existing} is a file, not a folder, so nothing can be created under it; "
             f"choose another {option}"
         )
-    _check_inputs(path, inputs, option)
+    check_outputs_apart([(option, path)], inputs, folders=True)
     if path.exists():
         if not overwrite:
             raise OutputExistsError(
@@ -132,12 +163,6 @@ def check_output(
     _check_writable(existing if existing != absolute else absolute.parent, path, option)
     sweep_temporaries(absolute)
     return path
-
-
-def same_file(a: Path, b: Path) -> bool:
-    """True when ``a`` and ``b`` are one file: the same path once links and ``..`` are resolved, or (both existing)
-    the same file by identity (a hard link to an input is that input)."""
-    return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
 
 
 def _existing_ancestor(path: Path) -> Path:
@@ -162,25 +187,13 @@ def check_output_file(what: str, path: str | Path) -> None:
         )
 
 
-def check_outputs(outputs: Iterable[tuple[str, str | Path]], inputs: Iterable[tuple[str, str | Path]]) -> None:
-    """Refuse, with InvalidConfigError, outputs that would replace an input or each other, or cannot be written.
-
-    ``outputs`` and ``inputs`` are ``(setting, path)`` pairs, e.g. ``("--json", path)``. An output may not be an
-    input file, nor an existing file directly in an input folder (``images.bin`` of a COLMAP model given as
-    ``--gt``); two outputs may not be the same file; each must pass :func:`check_output_file`.
-    """
-    named = []
-    inputs = [(what, Path(source)) for what, source in inputs]
-    for what, out in outputs:
-        out = Path(out)
-        for other_what, other in named:
-            if same_file(out, other):
-                raise InvalidConfigError(f"{what} {out} is also {other_what}; give the outputs different names")
-        for in_what, source in inputs:
-            inside = source.is_dir() and out.exists() and out.resolve().parent == source.resolve()
-            if inside or same_file(out, source):
-                raise InvalidConfigError(
-                    f"{what} {out} would overwrite the input {in_what} {source}; write the output elsewhere"
-                )
-        check_output_file(what, out)
-        named.append((what, out))
+def check_output_files(
+    outputs: Iterable[tuple[str, str | Path]], inputs: Iterable[tuple[str, str | Path | None]]
+) -> None:
+    """Refuse output files that would replace an input or each other (``check_outputs_apart``: OutputPathError),
+    or cannot be written (``check_output_file``: InvalidConfigError). ``outputs`` and ``inputs`` are
+    ``(setting, path)`` pairs, e.g. ``("--json", path)``."""
+    outputs = [(option, Path(out)) for option, out in outputs]
+    check_outputs_apart(outputs, inputs)
+    for option, out in outputs:
+        check_output_file(option, out)

@@ -54,7 +54,7 @@ from real_scenes import (
 )
 
 from gsff_plugin import logger
-from gsff_plugin.config import BuildConfig, LocalizerConfig
+from gsff_plugin.config import BuildConfig, LocalizerConfig, RunSettings
 from gsff_plugin.features import PRECISIONS, Extractor, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
@@ -191,8 +191,9 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, extractor
     start = time.perf_counter()
     if row in ("split", "split-refine", "plug", "proj-avg", "nn-upsampling"):
         gsff_map = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians,
-                             work / "maps" / scene.name / (map_name or row), device=device, overwrite=True,
-                             config=config, selector=None if row in ("split", "split-refine", "plug") else row)
+                             work / "maps" / scene.name / (map_name or row), config=config,
+                             run=RunSettings(device=device, overwrite=True),
+                             selector=None if row in ("split", "split-refine", "plug") else row)
         return gsff_map, float(gsff_map.stats["total_seconds"])
     views = load_views(scene.colmap_dir, scene.images_dir, max_size=BuildConfig().max_size)
     gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), extractor, BuildConfig().max_size,

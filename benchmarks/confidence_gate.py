@@ -39,7 +39,7 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
 from gsff_plugin import logger
-from gsff_plugin.config import LocalizerConfig
+from gsff_plugin.config import LocalizerConfig, RunSettings
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
@@ -72,8 +72,8 @@ def prepare_maps(work: Path, device: str, only: set[str], data: Path) -> tuple[d
             maps[name] = read_map(folder, with_tracks=False)
         else:
             logger.info("building the %s map", name)
-            maps[name] = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, folder, device=device,
-                                   overwrite=True)
+            maps[name] = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, folder,
+                                   run=RunSettings(device=device, overwrite=True))
     if "demo" not in maps:
         return scenes, maps
     demo, rng = maps["demo"], np.random.default_rng(0)

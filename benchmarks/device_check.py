@@ -137,7 +137,7 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     from gsff_plugin.adapters.synthetic_io import write_scene
     from gsff_plugin.eval.metrics import compute_errors, summarize
 
-    from gsff_plugin.config import LocalizerConfig
+    from gsff_plugin.config import LocalizerConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
     from gsff_plugin.pipelines.localize import localize
     from gsff_plugin.synthetic import make_scene
@@ -154,7 +154,7 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     scene_dir = work / "scene"
     clock = time.perf_counter()
     gsff_map = build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", work / "map",
-                         device=device_name)
+                         run=RunSettings(device=device_name))
     total = time.perf_counter() - clock
     timings = gsff_map.stats["timings"]
     for stage, seconds in timings.items():
@@ -166,7 +166,8 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
     # a speed check: the confidence gate is off, so that the CPU half's tiny scene (too few inliers to pass it)
     # still times every stage and scores its poses
     results = localize(work / "map", scene_dir / "queries_with_intrinsics.txt", scene_dir / "images",
-                       work / "results.txt", config=LocalizerConfig(confidence_gate=False), device=device_name)
+                       work / "results.txt", config=LocalizerConfig(confidence_gate=False),
+                       run=RunSettings(device=device_name))
     timed = results[1:] if len(results) > 1 else results  # the first query loads the extractor
     for stage in ("extract", "match", "pnp", "refine"):
         row("localize", f"{stage} per query (median)",

@@ -46,6 +46,7 @@ def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
     row, comparing the map with the single-process one in ``work / "map_0"`` when that exists."""
     from gsff_plugin.adapters.map_io import read_map
 
+    from gsff_plugin.config import BuildConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
 
     args = (scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", work / f"map_{workers}")
@@ -55,7 +56,8 @@ def build_run(scene_dir: Path, work: Path, workers: int, method: str) -> None:
         os.environ.setdefault("RAY_memory_monitor_refresh_ms", "0")  # a shared machine: no kills for others' memory
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
     clock = time.perf_counter()
-    built = build_map(*args, preset=method, device="cpu", overwrite=True, workers=workers or None)
+    built = build_map(*args, config=BuildConfig.preset(method),
+                      run=RunSettings(device="cpu", overwrite=True, workers=workers or None))
     seconds = time.perf_counter() - clock
     peaks = worker_peaks(ray, workers) if workers else {}
     same = "-"

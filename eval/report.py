@@ -8,10 +8,13 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from gsff_plugin.adapters.atomic import atomic_path, atomic_write_text
+
+from gsff_plugin.config import BuildConfig
+from gsff_plugin.features import DEFAULT_EXTRACTOR
 
 from .metrics import PoseErrors
 
@@ -97,3 +100,57 @@ def scenes_table(summaries: Mapping[str, Mapping], average: Mapping | None = Non
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+METHOD_LABELS = {"split": "SplitGS-Loc", "plug": "PlugGS-Loc"}
+
+
+def method_label(config: BuildConfig) -> str:
+    """The paper's name of a build's method, with its extractor when that is not the default one:
+    ``split`` -> SplitGS-Loc, ``plug`` with aliked-t16 -> PlugGS-Loc (aliked-t16)."""
+    label = METHOD_LABELS[config.method]
+    return label if config.extractor == DEFAULT_EXTRACTOR else f"{label} ({config.extractor})"
+
+
+def format_duration(seconds: float) -> str:
+    """``"42 s"`` below two minutes, ``"6.5 min"`` below two hours, else ``"15.0 h"``."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
+
+
+def _row(cells: Iterable[str]) -> str:
+    """One markdown table row of ``cells``."""
+    return "| " + " | ".join(cells) + " |"
+
+
+def benchmark_tables(title: str, label: str, scenes: Mapping[str, Mapping], average: Mapping) -> str:
+    """Markdown: the paper's table row (mapping time and size as means per scene, median cm/deg per scene, average),
+    ``scenes_table`` (counts, medians, recall), then per scene the map and what its inputs came from."""
+    header = ["", "Mapping time", "Size (MB)", *scenes, "Average (cm/°)"]
+    paper = [
+        _row(header),
+        "|" + "---|" * len(header),
+        _row([label, format_duration(average["mapping_seconds"]), f"{average['map_mb']:.1f}",
+              *(format_median(record) for record in scenes.values()), format_median(average)]),
+    ]
+    details = [
+        _row(["scene", "training views", "map points", "size (MB)", "mapping (s)", "training poses",
+              "query intrinsics", "ground truth"]),
+        "|" + "---|" * 8,
+        *(
+            _row([scene, str(record["num_train"]), str(record["num_points"]), f"{record['map_mb']:.2f}",
+                  f"{record['mapping_seconds']:.1f}", record["sources"].get("training_poses", ""),
+                  record["sources"].get("query_intrinsics", ""), record["sources"].get("ground_truth", "")])
+            for scene, record in scenes.items()
+        ),
+    ]
+    note = (
+        "Mapping time: the map build alone, mean per scene (the paper adds the RGB 3DGS training, about 6 min). "
+        "Size: what localization loads (xyz float64 + float16 descriptors), mean per scene. Medians in cm/°; a query "
+        "not localized counts as infinitely wrong."
+    )
+    return "\n".join([f"## {title}: {label}", "", *paper, "", note, "", scenes_table(scenes, average), "",
+                      *details]) + "\n"

@@ -263,3 +263,34 @@ def _preset(presets: dict[str, Any], name: str, overrides: dict[str, Any]) -> An
     if name not in presets:
         raise InvalidConfigError(f"preset {name!r} is unknown; use one of {', '.join(presets)}")
     return replace(presets[name], **overrides)
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """How and where a command runs, beside what it computes (``BuildConfig``, ``LocalizerConfig``): the device,
+    Ray (``workers`` for a local Ray with that many workers, or ``ray_address`` for a running cluster; neither: one
+    process) and whether an earlier output of the command may be replaced. Each field's ``metadata["help"]`` is
+    the help of its flag (``cli.common``); a command says after it what its own earlier output is.
+    """
+
+    device: str = field(default="auto", metadata={"help": "auto | cpu | cuda (default auto)"})
+    workers: int | None = field(default=None, metadata={
+        "help": "run on a local Ray with N worker processes (needs gsff-plugin[distributed])", "metavar": "N"})
+    ray_address: str | None = field(default=None, metadata={
+        "help": "run on the Ray cluster at ADDRESS (e.g. auto, or ray://head:10001); every worker needs this package "
+                "and the inputs on a path it can read", "metavar": "ADDRESS"})
+    overwrite: bool = field(default=False, metadata={
+        "help": "replace an earlier output of this command (one it recognises as its own), never an input"})
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.device, str) or not self.device:
+            raise InvalidConfigError(f"device = {self.device!r} must be auto, cpu or cuda (or cuda:N)")
+        if self.workers is not None:
+            check_integers(self, {"workers": 1})
+        if self.ray_address is not None and (not isinstance(self.ray_address, str) or not self.ray_address):
+            raise InvalidConfigError(f"ray_address = {self.ray_address!r} must be an address such as auto")
+        if self.workers is not None and self.ray_address is not None:
+            raise InvalidConfigError(f"workers = {self.workers} and ray_address = {self.ray_address!r}: give one of "
+                                     "them (a local Ray, or a running cluster)")
+        if not isinstance(self.overwrite, bool):
+            raise InvalidConfigError(f"overwrite = {self.overwrite!r} must be True or False")

@@ -70,8 +70,9 @@ def local_ray():
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory, demo_scene):
     """``gsff demo`` as the README runs it: ``(out_dir, summary)`` with out_dir/scene, out_dir/map, results."""
+    from gsff_plugin.config import RunSettings
     from gsff_plugin.pipelines.demo import run_demo
 
     out_dir = tmp_path_factory.mktemp("demo")
-    summary = run_demo(out_dir, seed=0, device="cpu", scene=demo_scene)
+    summary = run_demo(out_dir, run=RunSettings(device="cpu"), seed=0, scene=demo_scene)
     return out_dir, summary

@@ -12,7 +12,10 @@ import pycolmap
 import pytest
 import torch
 
+from gsff_plugin.config import BuildConfig, RunSettings
 from gsff_plugin.errors import FrameMismatchError, InputFileError, OutputExistsError
+
+CPU = RunSettings(device="cpu")
 
 pytestmark = pytest.mark.slow
 
@@ -112,7 +115,7 @@ def test_gaussians_in_another_frame_stop_the_build_with_a_clear_error(demo_run, 
     gaussians.means = gaussians.means * 0.01 + 1000.0  # a normalised, shifted frame
     write_ply(tmp_path / "moved.ply", gaussians)
     with pytest.raises(FrameMismatchError, match="coordinate frame"):
-        build_map(scene / "sparse", scene / "images", tmp_path / "moved.ply", tmp_path / "map", device="cpu")
+        build_map(scene / "sparse", scene / "images", tmp_path / "moved.ply", tmp_path / "map", run=CPU)
     assert not (tmp_path / "map").exists()
 
 
@@ -134,7 +137,7 @@ def test_bad_training_image_fails_before_any_work(demo_run, tmp_path, monkeypatc
 
     monkeypatch.setattr(build, "select_map_gaussians", no_work)
     with pytest.raises(InputFileError, match="0003.png"):
-        build.build_map(scene / "sparse", images, scene / "gaussians.ply", tmp_path / "map", device="cpu")
+        build.build_map(scene / "sparse", images, scene / "gaussians.ply", tmp_path / "map", run=CPU)
     assert not (tmp_path / "map").exists()
 
 
@@ -149,12 +152,12 @@ def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, t
     monkeypatch.setattr(build, "register_descriptors", interrupted)
     with pytest.raises(KeyboardInterrupt):
         build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map",
-                        device="cpu", preset="plug", anchors=64)
+                        config=BuildConfig.preset("plug", anchors=64), run=CPU)
     assert list(tmp_path.iterdir()) == []
 
     existing = demo_run[0] / "map"
     with pytest.raises(OutputExistsError, match="--overwrite"):
-        build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", existing, device="cpu")
+        build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", existing, run=CPU)
 
 
 @pytest.fixture
@@ -181,8 +184,9 @@ def no_work(monkeypatch):
     return build
 
 
-def _build(build, scene, out, **kwargs):
-    return build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, device="cpu", **kwargs)
+def _build(build, scene, out, overwrite=False, **settings):
+    return build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out,
+                           config=BuildConfig(**settings), run=RunSettings(device="cpu", overwrite=overwrite))
 
 
 @pytest.mark.parametrize("target, reason", [
@@ -321,7 +325,7 @@ def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no
     if not torch.cuda.is_available():
         with pytest.raises(InvalidConfigError, match="--device cuda"):
             no_work.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                              scene_copy.parent / "map", device="cuda")
+                              scene_copy.parent / "map", run=RunSettings(device="cuda"))
 
 
 def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
@@ -339,8 +343,8 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     logger.addHandler(caplog.handler)
     try:
         gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                             tmp_path / "map", device="cpu", preset="plug", anchors=2048, extractor="aliked-t16",
-                             max_size=64)
+                             tmp_path / "map", run=CPU,
+                             config=BuildConfig.preset("plug", anchors=2048, extractor="aliked-t16", max_size=64))
     finally:
         logger.removeHandler(caplog.handler)
     record = json.loads((tmp_path / "map" / "build.json").read_text())
@@ -372,7 +376,7 @@ def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_pat
             "--gaussians", str(tmp_path / "ns" / "splat.ply"), "--out", str(tmp_path / "map"), "--device", "cpu"]
 
     with pytest.raises(InputFileError) as error:
-        build.build_map(*[args[i] for i in (2, 4, 6, 8)], device="cpu")
+        build.build_map(*[args[i] for i in (2, 4, 6, 8)], run=CPU)
     options = set(re.findall(r"--[a-z][a-z-]+", str(error.value)))
     known = {o for a in build_parser()._subparsers._group_actions[0].choices["build"]._actions
              for o in a.option_strings}
@@ -400,15 +404,15 @@ def test_demo_checks_the_device_and_its_folder_first_and_leaves_nothing_on_failu
 
     if not torch.cuda.is_available():
         with pytest.raises(GSFFError, match="--device cuda"):
-            run_demo(tmp_path / "demo", device="cuda", scene=demo_scene)
+            run_demo(tmp_path / "demo", run=RunSettings(device="cuda"), scene=demo_scene)
         assert not (tmp_path / "demo").exists()
     with pytest.raises(OutputExistsError, match="--overwrite") as error:  # an earlier, complete demo
-        run_demo(demo_run[0], device="cpu", scene=demo_scene)
+        run_demo(demo_run[0], run=CPU, scene=demo_scene)
     assert "overwrite=True" not in str(error.value)
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("n")
     with pytest.raises(OutputExistsError, match="not a demo folder"):
-        run_demo(tmp_path / "mine", device="cpu", overwrite=True, scene=demo_scene)
+        run_demo(tmp_path / "mine", run=RunSettings(device="cpu", overwrite=True), scene=demo_scene)
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
 
 
@@ -421,5 +425,5 @@ def test_demo_failure_in_a_new_folder_removes_it(demo_scene, tmp_path, monkeypat
 
     monkeypatch.setattr(build, "select_map_gaussians", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        run_demo(tmp_path / "demo", device="cpu", scene=demo_scene)
+        run_demo(tmp_path / "demo", run=CPU, scene=demo_scene)
     assert list(tmp_path.iterdir()) == []

@@ -1,5 +1,4 @@
-"""build_map's one way in (a config, or a preset with overrides) and its baseline selectors (same checks, same
-hashes, same map folder as SplitGS-Loc / PlugGS-Loc maps)."""
+"""build_map's baseline selectors (same checks, same hashes, same map folder as SplitGS-Loc / PlugGS-Loc maps)."""
 
 from __future__ import annotations
 
@@ -12,12 +11,13 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.baselines import SELECTORS
-from gsff_plugin.config import BuildConfig
+from gsff_plugin.config import BuildConfig, RunSettings
 from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.synthetic import make_scene
 
 CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96, refine_points=False)  # maps = their selections
+CPU = RunSettings(device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +32,7 @@ def inputs(scene_dir):
 @pytest.mark.parametrize("selector", sorted(SELECTORS))
 def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp_path, selector):
     colmap, images, gaussians = inputs(scene_dir)
-    gsff_map = build_map(colmap, images, gaussians, tmp_path / "map", device="cpu", config=CONFIG, selector=selector)
+    gsff_map = build_map(colmap, images, gaussians, tmp_path / "map", config=CONFIG, run=CPU, selector=selector)
     expected = SELECTORS[selector](load_gaussians(gaussians), load_views(colmap, images, max_size=96), CONFIG)
     np.testing.assert_array_equal(gsff_map.xyz, expected.gaussians.means.double().numpy())
     record = json.loads((tmp_path / "map" / "build.json").read_text())
@@ -41,12 +41,7 @@ def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp
     np.testing.assert_array_equal(read_map(tmp_path / "map").xyz, gsff_map.xyz)
 
 
-@pytest.mark.parametrize("call", [
-    dict(config=CONFIG, tau=0.2),            # a config and an override
-    dict(config=CONFIG, preset="split"),     # a config and a preset
-    dict(selector="nearest"),                # no such baseline
-])
-def test_settings_come_one_way_and_are_checked_before_any_work(scene_dir, tmp_path, call):
-    with pytest.raises(InvalidConfigError):
-        build_map(*inputs(scene_dir), tmp_path / "map", device="cpu", **call)
+def test_an_unknown_selector_is_refused_before_any_work(scene_dir, tmp_path):
+    with pytest.raises(InvalidConfigError, match="selector = 'nearest' is unknown"):
+        build_map(*inputs(scene_dir), tmp_path / "map", config=CONFIG, run=CPU, selector="nearest")
     assert not (tmp_path / "map").exists()

@@ -9,7 +9,7 @@ from gsff_plugin.eval.readers import GT_FORMATS
 
 from gsff_plugin.cli import build_parser
 from gsff_plugin.cli.options import config_arguments
-from gsff_plugin.config import LOCALIZER_PRESETS, PRESETS, BuildConfig, LocalizerConfig
+from gsff_plugin.config import LOCALIZER_PRESETS, PRESETS, BuildConfig, LocalizerConfig, RunSettings
 from gsff_plugin.features import available_extractors
 
 
@@ -38,10 +38,11 @@ def test_choices_come_from_the_registries():
     build, localize = options(subparser("build")), options(subparser("localize"))
     assert build["extractor"].option_strings == ["--features"]
     assert build["extractor"].choices == available_extractors()
-    assert build["method"].choices == list(PRESETS)
+    assert build["preset"].choices == list(PRESETS)
     assert localize["preset"].choices == list(LOCALIZER_PRESETS) and "sparse" in LOCALIZER_PRESETS
     for command in ("cambridge", "7scenes"):
-        assert options(subparser(command))["localizer"].choices == list(LOCALIZER_PRESETS)
+        assert options(subparser(command))["preset"].choices == list(PRESETS)
+        assert options(subparser(command))["localizer_preset"].choices == list(LOCALIZER_PRESETS)
     assert options(subparser("eval"))["gt_format"].choices == ("auto", *GT_FORMATS)
 
 
@@ -58,19 +59,18 @@ def test_a_command_line_gives_the_preset_with_the_flags_given():
                                           "--out", "o", "--anchors", "2.5"])
 
 
-def test_gsff_build_hands_the_preset_and_the_flags_given_to_build_map(monkeypatch):
-    # --method names a preset (plug-fast), not BuildConfig.method (plug): it must not come back as an override
+def test_gsff_build_hands_the_preset_with_the_flags_given_and_the_run_settings_to_build_map(monkeypatch):
+    # --preset names a preset (plug-fast), not BuildConfig.method (plug); the run flags make one RunSettings
     seen = {}
     monkeypatch.setattr("gsff_plugin.pipelines.build.build_map", lambda *args, **kwargs: seen.update(kwargs))
     args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
-                                             "--out", "o", "--method", "plug-fast", "--tau", "0.2",
-                                             "--allow-misaligned"])
+                                             "--out", "o", "--preset", "plug-fast", "--tau", "0.2",
+                                             "--allow-misaligned", "--device", "cpu", "--overwrite",
+                                             "--workers", "3"])
     assert args.func(args) == 0
-    overrides = {k: v for k, v in seen.items() if k not in ("preset", "device", "overwrite", "transforms",
-                                                            "workers", "ray_address")}
-    assert seen["preset"] == "plug-fast" and overrides == {"tau": 0.2, "allow_misaligned": True}
-    config = BuildConfig.preset(seen["preset"], **overrides)
-    assert (config.method, config.extractor, config.tau, config.allow_misaligned) == ("plug", "aliked-t16", 0.2, True)
+    assert seen["config"] == BuildConfig.preset("plug-fast", tau=0.2, allow_misaligned=True)
+    assert (seen["config"].method, seen["config"].extractor) == ("plug", "aliked-t16")
+    assert seen["run"] == RunSettings(device="cpu", workers=3, overwrite=True)
     args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
                                              "--out", "o", "--no-allow-misaligned"])
     assert args.allow_misaligned is False

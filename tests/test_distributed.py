@@ -89,11 +89,12 @@ def tiny_scene_dir(small_scene, tmp_path_factory):
     return scene_dir
 
 
-def build(scene_dir, out, **kwargs):
+def build(scene_dir, out, workers=None, executor=None, **settings):
+    from gsff_plugin.config import BuildConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
 
-    return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out, device="cpu",
-                     **kwargs)
+    return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out,
+                     config=BuildConfig(**settings), run=RunSettings(device="cpu", workers=workers), executor=executor)
 
 
 @pytest.fixture(scope="module")
@@ -278,7 +279,7 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
 
     from gsff_plugin.adapters import read_results
 
-    from gsff_plugin.config import LocalizerConfig
+    from gsff_plugin.config import LocalizerConfig, RunSettings
     from gsff_plugin.pipelines.localize import localize
 
     map_dir, _ = tiny_reference_dir
@@ -292,8 +293,9 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
         out = tmp_path / label / "results.txt"
         out.parent.mkdir()
         # the gate is off: the tiny 160x120 scene's queries have too few inliers to pass it (26 and 60 < 70)
-        results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out, device="cpu",
-                           workers=workers, config=LocalizerConfig(confidence_gate=False))
+        results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out,
+                           config=LocalizerConfig(confidence_gate=False),
+                           run=RunSettings(device="cpu", workers=workers))
         assert [r.name for r in results] == names
         stats = [json.loads(line) for line in (out.parent / "results_stats.jsonl").read_text().splitlines()]
         assert [s["name"] for s in stats] == names
@@ -309,7 +311,7 @@ def test_a_default_build_never_imports_ray(tiny_scene_dir, tmp_path):
         "import sys\nfrom gsff_plugin.cli import main\n"
         f"code = main(['--quiet', 'build', '--colmap', r'{tiny_scene_dir / 'sparse'}', '--images', "
         f"r'{tiny_scene_dir / 'images'}', '--gaussians', r'{tiny_scene_dir / 'gaussians.ply'}', '--out', "
-        f"r'{tmp_path / 'map'}', '--method', 'plug-fast', '--device', 'cpu'])\n"
+        f"r'{tmp_path / 'map'}', '--preset', 'plug-fast', '--device', 'cpu'])\n"
         "ray = sorted(m for m in sys.modules if m.split('.')[0] == 'ray')\n"
         "assert code == 0 and not ray, ray\n"
     )

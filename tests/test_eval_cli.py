@@ -228,20 +228,20 @@ def test_outputs_that_would_overwrite_an_input_are_refused_before_work(tmp_path,
     inputs = {path: path.read_bytes() for path in (results, gt, queries, model / "images.bin")}
     base = ["eval", "--results", str(results), "--gt", str(gt), "--queries", str(queries)]
     cases = [
-        (["--json", str(tmp_path / "sub" / ".." / "results.txt")], "--json", f"--results {results}"),
-        (["--json", str(tmp_path / "link.txt")], "--json", f"--results {results}"),
-        (["--plot", str(gt)], "--plot", f"--gt {gt}"),
-        (["--csv", str(queries)], "--csv", f"--queries {queries}"),
-        (["--plot", str(tmp_path / "gt_test.png")], "--plot", f"--gt {gt}"),
+        (["--json", str(tmp_path / "sub" / ".." / "results.txt")], "--json", f"results file (--results) {results}"),
+        (["--json", str(tmp_path / "link.txt")], "--json", f"results file (--results) {results}"),
+        (["--plot", str(gt)], "--plot", f"ground truth (--gt) {gt}"),
+        (["--csv", str(queries)], "--csv", f"query list (--queries) {queries}"),
+        (["--plot", str(tmp_path / "gt_test.png")], "--plot", f"ground truth (--gt) {gt}"),
     ]
     (tmp_path / "gt_test_cumulative.png").symlink_to(gt)  # --plot X.png also writes X_cumulative.png
     for extra, option, target in cases:
         caplog.clear()
         assert main(base + extra) == 2, extra
-        assert f"{option} " in caplog.text and f"would overwrite the input {target}" in caplog.text, caplog.text
+        assert f"{option} " in caplog.text and f" is the {target}; an output never replaces" in caplog.text, caplog.text
     caplog.clear()
     assert main(["eval", "--results", str(results), "--gt", str(model), "--json", str(model / "images.bin")]) == 2
-    assert "would overwrite the input --gt" in caplog.text
+    assert f"--json {model / 'images.bin'} would replace a file of the ground truth (--gt) {model}" in caplog.text
     caplog.clear()
     assert main(base + ["--json", str(tmp_path / "sub")]) == 2
     assert f"--json {tmp_path / 'sub'}: is a folder; give a file name" in caplog.text

@@ -13,6 +13,7 @@ from gsff_plugin.adapters import read_results
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
+from gsff_plugin.config import RunSettings
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.pipelines.localize import localize
 
@@ -22,7 +23,8 @@ pytestmark = pytest.mark.gpu
 def test_cuda_build_gives_the_cpu_map(demo_run, gpu_device, tmp_path):
     out_dir, _ = demo_run
     scene = out_dir / "scene"
-    build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map", device=str(gpu_device))
+    build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map",
+              run=RunSettings(device=str(gpu_device)))
     cpu, gpu = read_map(out_dir / "map"), read_map(tmp_path / "map")
     assert gpu.config["device"] == gpu_device.type
     # The same selected Gaussians (split children: parent and position), in the same order.
@@ -45,7 +47,7 @@ def test_cuda_localization_gives_the_cpu_poses(demo_run, gpu_device, tmp_path):
     scene = out_dir / "scene"
     results = tmp_path / "results.txt"
     localize(out_dir / "map", scene / "queries_with_intrinsics.txt", scene / "images", results,
-             device=str(gpu_device))
+             run=RunSettings(device=str(gpu_device)))
     cpu, gpu = read_results(out_dir / "results.txt"), read_results(results)
     assert len(cpu) >= 3 and set(gpu) == set(cpu)
     errors = compute_errors(cpu, gpu)

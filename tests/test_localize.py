@@ -18,6 +18,7 @@ import pytest
 import torch
 from gsff_plugin.eval.metrics import compute_errors
 
+from gsff_plugin.config import RunSettings
 from gsff_plugin.errors import MapFormatError
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap, Observations
@@ -31,6 +32,8 @@ from gsff_plugin.pipelines.localize import (
     pose_change,
     stats_paths,
 )
+
+CPU = RunSettings(device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +169,7 @@ def test_batch_records_failures_and_keeps_going(scene, geometric_map, tmp_path):
     write_query_list(tmp_path / "queries.txt", queries)
 
     out = tmp_path / "results.txt"
-    results = localize(map_dir, tmp_path / "queries.txt", images, out, device="cpu")
+    results = localize(map_dir, tmp_path / "queries.txt", images, out, run=CPU)
     assert [r.name for r in results] == [name for name, _ in queries]
     poses = read_results(out)
     assert sorted(poses) == sorted(v.name for v in scene.query_views)  # the failed query has no line
@@ -190,7 +193,7 @@ def test_empty_map_is_a_clear_error(tmp_path, monkeypatch):
     (tmp_path / "queries.txt").write_text("a.png PINHOLE 64 48 50 50 32 24\n")
     (tmp_path / "a.png").write_bytes(b"")
     with pytest.raises(MapFormatError, match="no points"):
-        localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", device="cpu")
+        localize(tmp_path, tmp_path / "queries.txt", tmp_path, tmp_path / "results.txt", run=CPU)
 
 
 @pytest.mark.parametrize("setting", [

@@ -20,8 +20,11 @@ from test_map_io import make_map
 import gsff_plugin.pipelines.localize as localize_module
 from gsff_plugin import logger
 from gsff_plugin.cli import main
-from gsff_plugin.errors import InputFileError, MapFormatError, OutputExistsError
+from gsff_plugin.config import RunSettings
+from gsff_plugin.errors import InputFileError, MapFormatError, OutputPathError
 from gsff_plugin.pipelines.localize import LocalizationResult, localize, stats_paths
+
+CPU = RunSettings(device="cpu")
 
 WIDTH, HEIGHT = 64, 48
 
@@ -105,7 +108,7 @@ def test_results_are_on_disk_as_each_query_finishes(tmp_path, map_dir, calls):
     for index, name in enumerate(names):
         calls.action[name] = lambda index=index: seen.append(
             (len(out.read_text().splitlines()), len(stats_paths(out)[0].read_text().splitlines()), index))
-    localize(map_dir, queries, images, out, device="cpu")
+    localize(map_dir, queries, images, out, run=CPU)
     assert seen == [(0, 0, 0), (1, 1, 1), (2, 2, 2)]
     assert_poses(out, names)
 
@@ -116,7 +119,7 @@ def test_one_query_raising_is_its_failure_and_the_batch_goes_on(tmp_path, map_di
     calls.action["bb.png"] = lambda: (_ for _ in ()).throw(RuntimeError("mat1 and mat2 shapes cannot be multiplied"))
     out = tmp_path / "results.txt"
     with captured(caplog):
-        results = localize(map_dir, queries, images, out, device="cpu")
+        results = localize(map_dir, queries, images, out, run=CPU)
     logger.removeHandler(caplog.handler)
     assert [r.success for r in results] == [True, False, True]
     assert_poses(out, ["a.png", "ccc.png"])
@@ -139,7 +142,7 @@ def test_ctrl_c_keeps_what_is_written_and_the_cli_exits_130(tmp_path, map_dir, c
     out = tmp_path / "results.txt"
     with captured(caplog):
         with pytest.raises(KeyboardInterrupt):
-            localize(map_dir, queries, images, out, device="cpu")
+            localize(map_dir, queries, images, out, run=CPU)
         code = main(["localize", "--map", str(map_dir), "--queries", str(queries), "--images", str(images),
                      "--out", str(tmp_path / "cli.txt"), "--device", "cpu"])
     logger.removeHandler(caplog.handler)
@@ -171,7 +174,7 @@ def test_every_dropped_query_has_a_warning_and_a_stats_line(tmp_path, map_dir, c
     (images / "folder.png").mkdir()
     out = tmp_path / "results.txt"
     with captured(caplog):
-        localize(map_dir, queries, images, out, device="cpu")
+        localize(map_dir, queries, images, out, run=CPU)
     logger.removeHandler(caplog.handler)
     assert_poses(out, ["a.png", "e.png"])
     reasons = {r["name"]: r["reason"] for r in stats_of(out) if not r["success"]}
@@ -189,7 +192,7 @@ def test_wrong_images_folder_is_one_error_before_any_work(tmp_path, map_dir, cal
     (tmp_path / "elsewhere").mkdir()
     out = tmp_path / "results.txt"
     with pytest.raises(InputFileError, match=r"--images .*elsewhere: none of the 2 query images is there"):
-        localize(map_dir, queries, tmp_path / "elsewhere", out, device="cpu")
+        localize(map_dir, queries, tmp_path / "elsewhere", out, run=CPU)
     assert calls.names == [] and not out.exists()
 
 
@@ -198,7 +201,7 @@ def test_map_descriptors_of_another_dimension_are_an_error_before_the_loop(tmp_p
     queries, images = scene(tmp_path, ["a.png"])
     out = tmp_path / "results.txt"
     with pytest.raises(MapFormatError, match=r"descriptors are 64-D but its extractor disk gives 128-D"):
-        localize(map_dir, queries, images, out, device="cpu")
+        localize(map_dir, queries, images, out, run=CPU)
     assert calls.names == [] and not out.exists()
 
 
@@ -219,8 +222,8 @@ def test_an_output_that_is_an_input_is_refused(tmp_path, map_dir, calls, target)
     before = {p: p.read_bytes() for p in [queries, *local_map.rglob("*"), images / "a.png"] if p.is_file()}
     args = ["localize", "--map", str(local_map), "--queries", str(queries_used), "--images", str(images),
             "--out", str(out), "--device", "cpu"]
-    with pytest.raises((OutputExistsError, InputFileError), match=r"--out"):
-        localize(local_map, queries_used, images, out, device="cpu")
+    with pytest.raises(OutputPathError, match=r"--out"):
+        localize(local_map, queries_used, images, out, run=CPU)
     assert main(args) == 2
     assert {p: p.read_bytes() for p in before} == before and calls.names == []
 
@@ -230,7 +233,7 @@ def test_a_map_built_misaligned_is_warned_of_once(tmp_path, calls, caplog):
     map_dir = write_map(map_with(128, stats={"alignment": alignment}), tmp_path / "map")
     queries, images = scene(tmp_path, ["a.png", "bb.png", "ccc.png"])
     with captured(caplog):
-        localize(map_dir, queries, images, tmp_path / "results.txt", device="cpu")
+        localize(map_dir, queries, images, tmp_path / "results.txt", run=CPU)
     logger.removeHandler(caplog.handler)
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert len(warnings) == 1 and "3.1 %" in warnings[0] and str(map_dir) in warnings[0]

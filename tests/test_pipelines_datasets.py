@@ -4,6 +4,7 @@ put into fake localizer output, and (slow) the real build and localizer on a syn
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -16,14 +17,24 @@ import pycolmap
 import pytest
 from gsff_plugin.adapters.hloc_io import read_query_list
 from gsff_plugin.eval import metrics, readers
+from gsff_plugin.eval.report import format_duration, method_label
 from shared_data import DATA
 
 from gsff_plugin.cli import main
-from gsff_plugin.errors import InputFileError, InvalidConfigError, NameMismatchError, UnsupportedCameraError
+from gsff_plugin.cli.datasets import parse_override
+from gsff_plugin.config import BuildConfig, LocalizerConfig, RunSettings
+from gsff_plugin.errors import (
+    InputFileError,
+    InvalidConfigError,
+    NameMismatchError,
+    OutputPathError,
+    UnsupportedCameraError,
+)
 from gsff_plugin.pipelines import datasets as pipeline_common
 from gsff_plugin.pipelines.cambridge import pipeline as cambridge
 from gsff_plugin.pipelines.sevenscenes import pipeline as sevenscenes
 
+CPU = RunSettings(device="cpu")
 STAIRS_SAMPLE = DATA / "real" / "7scenes_stairs_sample"
 DSLAM_PGT = DATA / "pgt_7scenes" / "pgt" / "dslam" / "7scenes"
 
@@ -349,29 +360,29 @@ def perturbed(pose: np.ndarray, t_cm: float, r_deg: float) -> np.ndarray:
 
 
 class FakePipeline:
-    """Stands in for run_build / run_localize and records their arguments. ``gt[scene][name]`` is a query's pose,
-    ``offsets[scene][name]`` the error put into its estimate: (cm, deg), or None for a query not localized."""
+    """Stands in for the builder and the localizer of ``datasets`` and records their arguments.
+    ``gt[scene][name]`` is a query's pose, ``offsets[scene][name]`` the error put into its estimate: (cm, deg), or
+    None for a query not localized."""
 
     def __init__(self, gt: dict, offsets: dict, write_maps: bool = False):
         self.gt, self.offsets, self.write_maps = gt, offsets, write_maps
         self.builds, self.localizations = [], []
 
-    def build(self, colmap_dir, images_dir, gaussians_path, out_dir, method="split", device="auto", overwrite=False,
-              **overrides):
+    def build(self, colmap_dir, images_dir, gaussians_path, out_dir, config, run):
         scene = Path(out_dir).parent.name
         self.builds.append(dict(scene=scene, colmap_dir=Path(colmap_dir), images_dir=Path(images_dir),
-                                gaussians=Path(gaussians_path), method=method, device=device, overrides=overrides))
+                                gaussians=Path(gaussians_path), config=config, run=run))
         gsff_map = fake_map(scene, with_tracks=self.write_maps)
         if self.write_maps:
             from gsff_plugin.adapters.map_io import write_map
 
-            write_map(gsff_map, out_dir, overwrite=overwrite)
+            write_map(gsff_map, out_dir, overwrite=run.overwrite)
         return gsff_map
 
-    def localize(self, map_dir, queries_path, images_dir, out_results_path, config=None, device="auto"):
+    def localize(self, map_dir, queries_path, images_dir, out_results_path, config, run):
         scene = Path(map_dir).parent.name
         names = [name for name, _ in read_query_list(queries_path)]
-        self.localizations.append(dict(scene=scene, names=names, config=config))
+        self.localizations.append(dict(scene=scene, names=names, config=config, run=run))
         results = []
         for name in names:
             offset = self.offsets[scene][name]
@@ -380,8 +391,8 @@ class FakePipeline:
         return results
 
     def install(self, monkeypatch) -> None:
-        monkeypatch.setattr(pipeline_common, "run_build", self.build)
-        monkeypatch.setattr(pipeline_common, "run_localize", self.localize)
+        monkeypatch.setattr(pipeline_common, "build_map", self.build)
+        monkeypatch.setattr(pipeline_common, "localize", self.localize)
 
 
 def test_7scenes_cli_prints_and_writes_the_papers_table(tmp_path, monkeypatch, capsys):
@@ -399,14 +410,15 @@ def test_7scenes_cli_prints_and_writes_the_papers_table(tmp_path, monkeypatch, c
     out = tmp_path / "outputs"
     code = main(["7scenes", "--dataset", str(tmp_path), "--pgt", str(tmp_path / "pgt"), "--gaussians",
                  str(tmp_path / "3dgs" / "{scene}.ply"), "--outputs", str(out), "--train-poses", "dslam",
-                 "--set", "anchors=4096", "tau=0.2", "--device", "cpu", "--localizer", "fast"])
+                 "--set", "anchors=4096", "tau=0.2", "--device", "cpu", "--localizer-preset", "fast"])
     assert code == 0
     assert [build["scene"] for build in fake.builds] == ["chess", "fire"]
     chess = fake.builds[0]
     assert chess["colmap_dir"] == out / "chess" / "model_train" and chess["images_dir"] == tmp_path / "chess"
-    assert chess["gaussians"] == tmp_path / "3dgs" / "chess.ply" and chess["method"] == "split"
-    assert chess["overrides"] == {"anchors": 4096, "tau": 0.2} and chess["device"] == "cpu"
-    assert fake.localizations[0]["config"].match_threshold == 0.5  # the fast preset
+    assert chess["gaussians"] == tmp_path / "3dgs" / "chess.ply"
+    assert chess["config"] == BuildConfig.preset("split", anchors=4096, tau=0.2)
+    assert chess["run"] == fake.localizations[0]["run"] == RunSettings(device="cpu")
+    assert fake.localizations[0]["config"] == LocalizerConfig.preset("fast")
 
     # size: 24 bytes of xyz + 2 * 128 of descriptors per point, mean of 0.28 and 0.14 MB; time: mean total_seconds
     row = "| SplitGS-Loc | 30 s | 0.2 | 6.0/3.00 | 2.0/1.00 | 4.0/2.00 |"
@@ -447,13 +459,13 @@ def test_cambridge_run_reuses_an_existing_map(tmp_path, monkeypatch):
     again = second["scenes"]["ShopFacade"]
     assert again["mapping_seconds"] == 7.5 and again["map_mb"] == pytest.approx(record["map_mb"])
     assert again["median_t_cm"] == pytest.approx(20.0)
-    cambridge.run(tmp_path, gaussians, tmp_path / "out", overwrite=True)
-    assert len(fake.builds) == 2
+    cambridge.run(tmp_path, gaussians, tmp_path / "out", run=RunSettings(overwrite=True))
+    assert len(fake.builds) == 2 and fake.builds[1]["run"].overwrite
 
 
 def test_dataset_outputs_that_replace_inputs_or_cannot_be_written_are_refused_before_work(tmp_path, monkeypatch):
     """Checked before any scene is prepared or built: the outputs folder is no input folder (hloc's model_train
-    would be replaced by the rescaled one), and the dataset reports can be written."""
+    would be replaced by the rescaled one) and holds none, and the dataset reports can be written."""
     make_cambridge(tmp_path)
     gaussians = tmp_path / "shop.ply"
     gaussians.write_text("stand-in")
@@ -461,11 +473,13 @@ def test_dataset_outputs_that_replace_inputs_or_cannot_be_written_are_refused_be
     fake.install(monkeypatch)
     gt_dir = tmp_path / cambridge.HLOC_GT_DIR
     model_train = {path: path.read_bytes() for path in (gt_dir / "ShopFacade" / "model_train").iterdir()}
-    with pytest.raises(InvalidConfigError, match=f"outputs {gt_dir} is the input gt_dir"):
+    with pytest.raises(OutputPathError, match=f"--outputs {gt_dir} is the hloc ground truth folder .--gt-dir. "):
         cambridge.run(tmp_path, gaussians, gt_dir)
     assert {path: path.read_bytes() for path in (gt_dir / "ShopFacade" / "model_train").iterdir()} == model_train
-    with pytest.raises(InvalidConfigError, match="is the input dataset"):
+    with pytest.raises(OutputPathError, match=f"holds the scene folder ShopFacade .--dataset. {tmp_path}/ShopFacade"):
         cambridge.run(tmp_path, gaussians, tmp_path / "ShopFacade" / "..")
+    with pytest.raises(OutputPathError, match="lies inside the scene folder ShopFacade"):
+        cambridge.run(tmp_path, gaussians, tmp_path / "ShopFacade" / "outputs")
     (tmp_path / "out" / "benchmark.json").mkdir(parents=True)
     with pytest.raises(InvalidConfigError, match=r"benchmark.json: is a folder"):
         cambridge.run(tmp_path, gaussians, tmp_path / "out")
@@ -486,12 +500,14 @@ def test_one_gaussians_path_for_several_scenes_is_refused(tmp_path):
         pipeline_common.scene_gaussians(str(tmp_path / "{scene}.ply"), "fire", 2)
 
 
-def test_method_labels_and_durations():
-    assert pipeline_common.method_label("split") == "SplitGS-Loc"
-    assert pipeline_common.method_label("plug-fast") == "PlugGS-Loc (plug-fast)"
-    assert [pipeline_common.format_duration(s) for s in (42.4, 390.0, 54000.0)] == ["42 s", "6.5 min", "15.0 h"]
-    assert pipeline_common.parse_override("extractor=aliked-t16") == ("extractor", "aliked-t16")
-    assert pipeline_common.parse_override("beta=1.2") == ("beta", 1.2)
+def test_method_labels_durations_and_settings_on_the_command_line():
+    assert method_label(BuildConfig.preset("split", anchors=4096)) == "SplitGS-Loc"
+    assert method_label(BuildConfig.preset("plug-fast")) == "PlugGS-Loc (aliked-t16)"
+    assert [format_duration(s) for s in (42.4, 390.0, 54000.0)] == ["42 s", "6.5 min", "15.0 h"]
+    assert parse_override("extractor=aliked-t16") == ("extractor", "aliked-t16")
+    assert parse_override("beta=1.2") == ("beta", 1.2)
+    with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
+        parse_override("anchors")
 
 
 # ------------------------------------------------- end to end: the real build and localizer, a synthetic scene
@@ -582,10 +598,10 @@ def test_end_to_end_with_the_real_builder_on_both_layouts(synthetic):
     synthetic_as_cambridge(scene, root)
     synthetic_as_7scenes(scene, root)
     gaussians = root / "3dgs" / "{scene}.ply"
-    camb = cambridge.run(root, gaussians, root / "outc", scenes=["ShopFacade"], device="cpu")["scenes"]["ShopFacade"]
+    camb = cambridge.run(root, gaussians, root / "outc", scenes=["ShopFacade"], run=CPU)["scenes"]["ShopFacade"]
     shutil.copytree(root / "outc" / "ShopFacade" / "map", root / "out7" / "chess" / "map")
     seven = sevenscenes.run(root, root / "pgt", gaussians, root / "out7", scenes=["chess"], train_poses="dslam",
-                            device="cpu")["scenes"]["chess"]
+                            run=CPU)["scenes"]["chess"]
     for record in (camb, seven):
         assert record["num_queries"] == SYNTHETIC_QUERIES and record["num_train"] == len(scene.train_views)
         assert record["num_localized"] >= SYNTHETIC_QUERIES - 1
@@ -606,16 +622,15 @@ def test_cambridge_scenes_on_two_ray_workers_equal_the_single_process_run(local_
     from gsff_plugin.adapters.map_io import read_map
     from gsff_plugin.adapters.ply import write_ply
 
-    from gsff_plugin.config import LocalizerConfig
-
     for name, train_views in (("OldHospital", range(6)), ("ShopFacade", range(5))):
         synthetic_as_cambridge(small_scene, tmp_path, name, list(train_views))
         write_ply(tmp_path / "3dgs" / f"{name}.ply", small_scene.gaussians)
     reports = {}
     for label, workers in (("single", None), ("ray", 2)):
         # the gate is off: the 160x120 queries have too few inliers to pass it
-        reports[label] = cambridge.run(tmp_path, tmp_path / "3dgs" / "{scene}.ply", tmp_path / label, device="cpu",
-                                       localizer_config=LocalizerConfig(confidence_gate=False), workers=workers)
+        reports[label] = cambridge.run(tmp_path, tmp_path / "3dgs" / "{scene}.ply", tmp_path / label,
+                                       localizer=LocalizerConfig(confidence_gate=False),
+                                       run=RunSettings(device="cpu", workers=workers))
     single, ray = (tmp_path / label for label in ("single", "ray"))
     files = [sorted(path.relative_to(out) for path in out.rglob("*")) for out in (single, ray)]
     assert files[1] == files[0] and Path("ShopFacade/map/descriptors.h5") in files[0]

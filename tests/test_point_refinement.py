@@ -29,7 +29,7 @@ from gsff_plugin.build.refine_points import (
     triangulate,
 )
 from gsff_plugin.build.select import Selection
-from gsff_plugin.config import BuildConfig
+from gsff_plugin.config import BuildConfig, RunSettings
 from gsff_plugin.features.base import Extractor, sample_dense
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.pipelines.build import build_map, map_from_selection
@@ -412,7 +412,7 @@ def test_cli_flags_and_settings_reach_the_build(monkeypatch):
     for flag, expected in (["--refine-points"], True), (["--no-refine-points"], False), ([], None):
         seen.clear()
         args = build_parser("build").parse_args(common + flag)
-        assert args.func(args) == 0 and seen.get("refine_points") is expected
+        assert args.func(args) == 0 and seen["config"].refine_points is expected
     config = BuildConfig.preset("split", refine_points=True, refine_views=5, refine_move_scale=2.0)
     assert config.refine_settings().views == 5 and config.refine_settings().move_scale == 2.0
     assert BuildConfig.from_dict(config.to_dict()) == config
@@ -432,8 +432,8 @@ def test_the_default_refines_with_dense_extractors_only_and_build_json_says_what
     scene = write_scene(make_scene("tiny", seed=0, num_train=4, num_query=1), tmp_path / "scene")
     for extractor, expected in (("disk", True), ("aliked-t16", False)):
         out = tmp_path / extractor
-        build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, device="cpu", preset="plug",
-                  anchors=512, extractor=extractor, max_size=160)
+        build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, run=RunSettings(device="cpu"),
+                  config=BuildConfig.preset("plug", anchors=512, extractor=extractor, max_size=160))
         recorded = read_map(out).config
         assert recorded["refine_points"] is expected, recorded
         assert ("point_refinement" in read_map(out).stats) is expected

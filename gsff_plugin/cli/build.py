@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import distributed_options
+from .common import PRESET_HELP, add_run_arguments, run_settings
 
 
 def register(subparsers) -> None:
@@ -18,21 +18,17 @@ def register(subparsers) -> None:
     parser.add_argument("--transforms", help="nerfstudio's dataparser_transforms.json for a splatfacto PLY "
                         "(default: the one beside the PLY)")
     parser.add_argument("--out", required=True, help="map folder to write (must not exist unless --overwrite)")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace a previous map folder (one holding build.json); never an input or another "
-                             "file or folder")
-    distributed_options(parser)
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
 def add_settings(parser) -> None:
-    """``--method`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig`` setting."""
+    """The run flags (``common``), ``--preset`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig``
+    setting."""
     from ..config import PRESETS, BuildConfig
     from .options import add_config_arguments
 
-    parser.add_argument("--method", default="split", choices=list(PRESETS),
-                        help="preset: split = SplitGS-Loc (default), plug = PlugGS-Loc, -fast: lighter features")
+    add_run_arguments(parser, overwrite="a map folder (one holding build.json)")
+    parser.add_argument("--preset", default="split", choices=list(PRESETS), help=PRESET_HELP)
     add_config_arguments(parser, BuildConfig, skip=("method",))
 
 
@@ -41,8 +37,7 @@ def run(args) -> int:
     from ..pipelines.build import build_map
     from .options import config_arguments
 
-    build_map(args.colmap, args.images, args.gaussians, args.out, preset=args.method, device=args.device,
-              overwrite=args.overwrite, transforms=args.transforms, workers=args.workers,
-              ray_address=args.ray_address,
-              **config_arguments(args, BuildConfig, skip=("method",)))
+    config = BuildConfig.preset(args.preset, **config_arguments(args, BuildConfig, skip=("method",)))
+    build_map(args.colmap, args.images, args.gaussians, args.out, config=config, run=run_settings(args),
+              transforms=args.transforms)
     return 0

@@ -4,18 +4,21 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
-from .common import distributed_options
+from .common import LOCALIZER_PRESET_HELP, PRESET_HELP, add_run_arguments, run_settings
 
 
-def _override(text: str) -> tuple[str, object]:
-    from ..pipelines.datasets import parse_override
-
+def parse_override(text: str) -> tuple[str, object]:
+    """``"anchors=4096"`` -> ("anchors", 4096): the value as JSON (numbers, true/false) or else as a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: write a build setting as KEY=VALUE, e.g. anchors=4096")
     try:
-        return parse_override(text)
-    except ValueError as error:
-        raise argparse.ArgumentTypeError(str(error)) from None
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -25,21 +28,21 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outputs", type=Path, required=True, help="folder for models, maps, results and the table")
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
                         help="scene folder names to run (default: every scene of the dataset found under --dataset)")
-    parser.add_argument("--set", dest="overrides", type=_override, nargs="+", default=[], metavar="KEY=VALUE",
-                        help="build settings, e.g. anchors=4096 tau=0.1 extractor=aliked-n16")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    parser.add_argument("--overwrite", action="store_true", help="rebuild maps that exist (default: reuse them)")
-    distributed_options(parser)  # here: one Ray task per scene
-    parser.set_defaults(add_settings=_presets)
+    parser.add_argument("--set", dest="overrides", type=parse_override, nargs="+", default=[], metavar="KEY=VALUE",
+                        help="build settings replacing the preset's, e.g. anchors=4096 tau=0.1 extractor=aliked-n16")
+    parser.set_defaults(add_settings=add_settings)
 
 
-def _presets(parser: argparse.ArgumentParser) -> None:
-    """``--method`` and ``--localizer``, with the presets of ``config.PRESETS`` and ``config.LOCALIZER_PRESETS``."""
+def add_settings(parser: argparse.ArgumentParser) -> None:
+    """``--preset`` and ``--localizer-preset`` (``config.PRESETS``, ``config.LOCALIZER_PRESETS``) and the run
+    flags (``common``)."""
     from ..config import LOCALIZER_PRESETS, PRESETS
 
-    parser.add_argument("--method", default="split", choices=list(PRESETS),
-                        help="build preset: split (SplitGS-Loc), plug (PlugGS-Loc), split-fast, plug-fast")
-    parser.add_argument("--localizer", default="default", choices=list(LOCALIZER_PRESETS), help="localizer preset")
+    parser.add_argument("--preset", default="split", choices=list(PRESETS), help=PRESET_HELP)
+    parser.add_argument("--localizer-preset", default="default", choices=list(LOCALIZER_PRESETS),
+                        help=LOCALIZER_PRESET_HELP)
+    add_run_arguments(parser, overwrite="the scenes' maps, which are rebuilt (without it an existing map is reused)",
+                      ray_note="; here one Ray task per scene")
 
 
 def register(subparsers) -> None:
@@ -76,19 +79,19 @@ def register(subparsers) -> None:
     sevenscenes.set_defaults(func=run_sevenscenes)
 
 
-def _localizer(args):
-    from ..config import LocalizerConfig
+def _settings(args) -> dict:
+    """The pipelines' ``build``, ``localizer`` and ``run`` settings of the parsed flags."""
+    from ..config import BuildConfig, LocalizerConfig
 
-    return LocalizerConfig.preset(args.localizer)
+    return dict(build=BuildConfig.preset(args.preset, **dict(args.overrides)),
+                localizer=LocalizerConfig.preset(args.localizer_preset), run=run_settings(args))
 
 
 def run_cambridge(args) -> int:
     from ..pipelines.cambridge import pipeline as cambridge
 
     cambridge.run(args.dataset, args.gaussians, args.outputs, scenes=args.scenes, gt_dir=args.gt_dir,
-                  gt_source=args.gt_source, method=args.method, device=args.device, overwrite=args.overwrite,
-                  localizer_config=_localizer(args), workers=args.workers,
-                  ray_address=args.ray_address, **dict(args.overrides))
+                  gt_source=args.gt_source, **_settings(args))
     return 0
 
 
@@ -97,7 +100,5 @@ def run_sevenscenes(args) -> int:
 
     sevenscenes.run(args.dataset, args.pgt, args.gaussians, args.outputs, scenes=args.scenes,
                     train_poses=args.train_poses, train_model=args.train_model, train_stride=args.train_stride,
-                    method=args.method, device=args.device, overwrite=args.overwrite,
-                    localizer_config=_localizer(args), workers=args.workers,
-                    ray_address=args.ray_address, **dict(args.overrides))
+                    **_settings(args))
     return 0

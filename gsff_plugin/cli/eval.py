@@ -7,6 +7,9 @@ from pathlib import Path
 
 from .. import logger
 
+INPUTS = {"results": "results file", "gt": "ground truth", "queries": "query list"}
+"""The input settings of ``gsff eval``, as its messages name them."""
+
 
 def _threshold(text: str):
     from ..eval.metrics import parse_threshold
@@ -120,13 +123,13 @@ def _plot_paths(plot: Path, labels: list[str]) -> dict[str, Path]:
 
 def _check_outputs(args, labels: list[str]) -> None:
     """Every output differs from every input and can be written, before anything is read."""
-    from ..adapters.outputs import check_outputs
+    from ..adapters.outputs import check_output_files
 
     outputs = [(f"--{option}", getattr(args, option)) for option in ("json", "csv") if getattr(args, option)]
     if args.plot:
         outputs += [("--plot", path) for path in _plot_paths(args.plot, labels).values()]
-    inputs = [(f"--{option}", path) for option in ("results", "gt", "queries") for path in getattr(args, option) or []]
-    check_outputs(outputs, inputs)
+    inputs = [(f"{what} (--{option})", path) for option, what in INPUTS.items() for path in getattr(args, option) or []]
+    check_output_files(outputs, inputs)
 
 
 def _scored_gt(readers, gt: dict, gt_path: Path, queries_path: Path | None) -> dict:

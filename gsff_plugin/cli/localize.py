@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import distributed_options
+from .common import LOCALIZER_PRESET_HELP, add_run_arguments, run_settings
 
 
 def register(subparsers) -> None:
@@ -16,19 +16,17 @@ def register(subparsers) -> None:
     parser.add_argument("--queries", required=True, help="hloc query list with intrinsics: name MODEL w h params...")
     parser.add_argument("--images", required=True, help="folder the query names are relative to")
     parser.add_argument("--out", required=True, help="results file to write")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
-    distributed_options(parser)
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
 def add_settings(parser) -> None:
-    """``--preset`` (``config.LOCALIZER_PRESETS``) and one flag per ``LocalizerConfig`` setting."""
+    """The run flags (``common``; no ``--overwrite``: the results are always replaced, never an input),
+    ``--preset`` (``config.LOCALIZER_PRESETS``) and one flag per ``LocalizerConfig`` setting."""
     from ..config import LOCALIZER_PRESETS, LocalizerConfig
     from .options import add_config_arguments
 
-    parser.add_argument("--preset", default="default", choices=list(LOCALIZER_PRESETS),
-                        help="default: STDLoc's matching and PnP, then 2 rounds of dense refinement; sparse: "
-                             "without the refinement; fast: threshold 0.5, 100..1000 RANSAC trials, no refinement")
+    add_run_arguments(parser)
+    parser.add_argument("--preset", default="default", choices=list(LOCALIZER_PRESETS), help=LOCALIZER_PRESET_HELP)
     add_config_arguments(parser, LocalizerConfig)
 
 
@@ -39,8 +37,7 @@ def run(args) -> int:
 
     config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))
     try:
-        results = localize(args.map, args.queries, args.images, args.out, config=config, device=args.device,
-                           workers=args.workers, ray_address=args.ray_address)
+        results = localize(args.map, args.queries, args.images, args.out, config=config, run=run_settings(args))
     except KeyboardInterrupt:  # localize has said what it kept
         return 130
     return 0 if any(r.success for r in results) else 1

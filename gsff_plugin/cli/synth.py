@@ -34,9 +34,14 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--no-artefacts", action="store_true", help="only clean surface Gaussians")
     parser.add_argument("--device", default="cpu", help="where to render: cpu | cuda (default cpu)")
-    parser.add_argument("--overwrite", action="store_true",
-                        help="replace OUT if it is an earlier synthetic scene (holds synthetic.json)")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, add_settings=add_settings)
+
+
+def add_settings(parser) -> None:
+    """``--overwrite`` (``common``)."""
+    from .common import add_overwrite_argument
+
+    add_overwrite_argument(parser, "a synthetic scene folder (one holding synthetic.json)")
 
 
 def run(args) -> int:

@@ -30,7 +30,7 @@ from ..baselines import SELECTORS
 from ..build.refine_points import RefineSettings, make_caches, refine_points, registration_hook
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
-from ..config import BuildConfig
+from ..config import BuildConfig, RunSettings
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, InvalidConfigError
 from ..executors import Executor
@@ -170,50 +170,40 @@ def build_map(
     images_dir: str | Path,
     gaussians_path: str | Path,
     out_dir: str | Path,
-    preset: str | None = None,
-    device: str = "auto",
-    overwrite: bool = False,
     config: BuildConfig | None = None,
+    run: RunSettings | None = None,
     selector: str | None = None,
     transforms: str | Path | None = None,
-    workers: int | None = None,
-    ray_address: str | None = None,
     executor: Executor | None = None,
-    **config_overrides,
 ) -> GSFFMap:
     """Build a map and write it to ``out_dir``; returns the in-memory map.
 
-    The settings come one way: a whole ``config``, or the preset named ``preset`` (``config.PRESETS``; "split"
-    by default) with ``config_overrides`` such as ``tau``, ``beta``, ``anchors``, ``seed``, ``extractor``,
-    ``max_size``, ``allow_misaligned`` (None values are ignored); giving ``config`` and a preset or overrides is
-    an error.
-    ``config.method`` (split | plug) is SplitGS-Loc or PlugGS-Loc. ``selector``: None (that method's sampling)
-    or a baseline of ``baselines.SELECTORS`` (proj-avg, nn-upsampling), which chooses the map Gaussians instead;
-    the map's config records it as its method. ``device`` is auto | cpu | cuda; ``transforms``: nerfstudio's
-    dataparser_transforms.json for a splatfacto PLY.
-    Every input and the output are checked before any heavy work (``check_inputs``); ``overwrite`` replaces
-    only a previous map folder (one holding ``build.json``), never an input or anything else.
+    Build settings, what the map is (recorded in its ``build.json``): ``config`` (default the ``split`` preset;
+    another with ``BuildConfig.preset(name, **fields)``), ``selector`` and ``transforms``. ``config.method``
+    (split | plug) is SplitGS-Loc or PlugGS-Loc. ``selector``: None (that method's sampling) or a baseline of
+    ``baselines.SELECTORS`` (proj-avg, nn-upsampling), which chooses the map Gaussians instead; the map's config
+    records it as its method. ``transforms``: nerfstudio's dataparser_transforms.json for a splatfacto PLY.
+    Run settings, how it runs (``run``, default ``RunSettings()``): ``device`` (auto | cpu | cuda); ``overwrite``
+    replaces only a previous map folder (one holding ``build.json``), never an input or anything else;
     ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
     stages as Ray tasks (``mapreduce.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
     map is the single-process one (descriptors within float32 rounding).
+    Every input and the output are checked before any heavy work (``check_inputs``).
     """
     start = time.perf_counter()
-    overrides = {k: v for k, v in config_overrides.items() if v is not None}
-    if config is not None and (preset is not None or overrides):
-        raise InvalidConfigError(f"build_map got a config and also preset={preset!r} / overrides {sorted(overrides)}:"
-                                 " give one of them (replace fields of a config with dataclasses.replace)")
-    config = config or BuildConfig.preset(preset or "split", **overrides)
+    config = config or BuildConfig()
+    run = run or RunSettings()
     if selector is not None and selector not in SELECTORS:
         raise InvalidConfigError(f"selector = {selector!r} is unknown; use one of {', '.join(SELECTORS)} or None")
     select = SELECTORS[selector] if selector else select_map_gaussians
-    worker_device, device = device, resolve_device(device)
-    label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
-    logger.info("building a %s map with %s", label, config)
+    worker_device, device = run.device, resolve_device(run.device)
     views, gaussians, alignment = check_inputs(
-        colmap_dir, images_dir, gaussians_path, out_dir, config, device, overwrite, transforms
+        colmap_dir, images_dir, gaussians_path, out_dir, config, device, run.overwrite, transforms
     )
+    label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
+    logger.info("building a %s map with these settings:\n%s", label, config)
     extractor = get_extractor(config.extractor, device, config.precision)
-    executor = executor or make_executor(workers, ray_address)
+    executor = executor or make_executor(run)
     input_seconds = time.perf_counter() - start
 
     if selector is None and executor is not None:
@@ -244,7 +234,7 @@ def build_map(
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
-    write_map(gsff_map, out_dir, overwrite=overwrite)
+    write_map(gsff_map, out_dir, overwrite=run.overwrite)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
         mapping_seconds, ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()),

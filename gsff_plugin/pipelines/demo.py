@@ -19,8 +19,10 @@ from ..adapters import read_results
 from ..adapters.atomic import atomic_write_text
 from ..adapters.outputs import check_output
 from ..adapters.synthetic_io import write_scene
+from ..config import BuildConfig, RunSettings
 from ..devices import resolve_device
 from ..eval.metrics import compute_errors, summarize
+from ..eval.report import method_label
 from ..synthetic import make_scene
 from .build import build_map
 from .localize import localize
@@ -39,24 +41,26 @@ def _unfinished(out_dir: Path) -> bool:
         return False
 
 
-def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, method: str = "split",
-             device: str = "auto", overwrite: bool = False, scene=None) -> dict:
+def run_demo(out_dir: str | Path, config: BuildConfig | None = None, run: RunSettings | None = None,
+             scene_preset: str = DEMO_PRESET, seed: int = 0, scene=None) -> dict:
     """Run the whole pipeline on a synthetic scene in ``out_dir``; returns the eval summary plus map facts.
 
-    ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses. ``scene``:
-    an already made ``SyntheticScene`` to use instead of ``make_scene(preset, seed)``. The device and
-    ``out_dir`` are checked first (an existing ``out_dir`` must be empty, or an earlier demo's with
-    ``overwrite``; see the module docstring).
+    ``out_dir/scene`` holds the scene, ``out_dir/map`` the map, ``out_dir/results.txt`` the poses. ``config``:
+    the build settings (default the ``split`` preset); ``run``: the run settings (``device``, ``overwrite``;
+    Ray is not used). ``scene``: an already made ``SyntheticScene`` to use instead of
+    ``make_scene(scene_preset, seed)``. The device and ``out_dir`` are checked first (an existing ``out_dir``
+    must be empty, or an earlier demo's with ``run.overwrite``; see the module docstring).
     """
     out_dir = Path(out_dir)
-    device = resolve_device(device)
-    replace = overwrite or _unfinished(out_dir) or (out_dir.is_dir() and not any(out_dir.iterdir()))
+    config, run = config or BuildConfig(), run or RunSettings()
+    device = resolve_device(run.device)
+    replace = run.overwrite or _unfinished(out_dir) or (out_dir.is_dir() and not any(out_dir.iterdir()))
     check_output(out_dir, replace, marker=DEMO_MARKER, kind="demo folder")
     created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out_dir / DEMO_MARKER, json.dumps({"complete": False}) + "\n")
     try:
-        summary = _run(out_dir, preset, seed, method, device, replace, scene)
+        summary = _run(out_dir, scene_preset, seed, config, RunSettings(device=device, overwrite=replace), scene)
     except BaseException:
         if created:
             shutil.rmtree(out_dir, ignore_errors=True)
@@ -65,7 +69,7 @@ def run_demo(out_dir: str | Path, preset: str = DEMO_PRESET, seed: int = 0, meth
     return summary
 
 
-def _run(out_dir: Path, preset: str, seed: int, method: str, device: str, overwrite: bool, scene) -> dict:
+def _run(out_dir: Path, preset: str, seed: int, config: BuildConfig, run: RunSettings, scene) -> dict:
     """The demo's four steps in ``out_dir`` (checked by ``run_demo``)."""
     scene_dir, map_dir, results_path = out_dir / "scene", out_dir / "map", out_dir / "results.txt"
     seconds = {}
@@ -75,21 +79,20 @@ def _run(out_dir: Path, preset: str, seed: int, method: str, device: str, overwr
         logger.info("step 1/4: making the synthetic '%s' scene (seed %d): textured surfaces covered by "
                     "Gaussians, training and query cameras, rendered images -> %s", preset, seed, scene_dir)
         scene = make_scene(preset, seed=seed)
-    write_scene(scene, scene_dir, overwrite=overwrite)
+    write_scene(scene, scene_dir, overwrite=run.overwrite)
     seconds["scene"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
     logger.info("step 2/4: building the %s map: weights of every Gaussian in every training view, "
-                "sampling, one descriptor per Gaussian -> %s", "SplitGS-Loc" if method == "split" else "PlugGS-Loc",
-                map_dir)
+                "sampling, one descriptor per Gaussian -> %s", method_label(config), map_dir)
     gsff_map = build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", map_dir,
-                         preset=method, device=device, overwrite=overwrite)
+                         config=config, run=run)
     seconds["build"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
     logger.info("step 3/4: localizing the %d query images: keypoints, nearest map descriptor, pycolmap PnP, "
                 "dense refinement -> %s", len(scene.query_views), results_path)
-    localize(map_dir, scene_dir / "queries_with_intrinsics.txt", scene_dir / "images", results_path, device=device)
+    localize(map_dir, scene_dir / "queries_with_intrinsics.txt", scene_dir / "images", results_path, run=run)
     seconds["localize"] = time.perf_counter() - clock
 
     logger.info("step 4/4: scoring the poses against the exact ground truth %s", scene_dir / "queries_gt.txt")
@@ -112,4 +115,4 @@ def format_table(summary: dict) -> str:
         ("time", ", ".join(f"{k} {v:.1f} s" for k, v in summary["seconds"].items())),
         ("build stages", ", ".join(f"{k} {v:.1f} s" for k, v in summary["stage_seconds"].items())),
     ]
-    return "\n".join(["| | |", "|---|---|"] + [f"| {name} | {value} |" for name, value in rows])
+    return "\n".join(["| demo | outcome |", "|---|---|"] + [f"| {name} | {value} |" for name, value in rows])

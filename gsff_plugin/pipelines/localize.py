@@ -29,15 +29,14 @@ from ..adapters.hloc_io import invalid_intrinsics, read_query_list, result_line
 from ..adapters.images import read_image
 from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
-from ..adapters.outputs import same_file
+from ..adapters.outputs import check_output_files
 from ..adapters.pose import estimate_pose
-from ..config import LocalizerConfig
+from ..config import LocalizerConfig, RunSettings
 from ..devices import resolve_device
 from ..errors import (
     GSFFError,
     InputFileError,
     MapFormatError,
-    OutputExistsError,
     UnsupportedCameraError,
 )
 from ..features import get_extractor
@@ -250,9 +249,7 @@ def localize(
     images_dir: str | Path,
     out: str | Path,
     config: LocalizerConfig | None = None,
-    device: str = "auto",
-    workers: int | None = None,
-    ray_address: str | None = None,
+    run: RunSettings | None = None,
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
@@ -261,21 +258,25 @@ def localize(
     any reason (its exception included) is a stats line with its reason and a warning, and the batch goes on.
     Ctrl-C stops it with what is written (and the summary so far), then re-raises ``KeyboardInterrupt``. Before
     any work: outputs that are inputs, a wrong images folder and a map the extractor cannot match are errors.
-    ``workers`` (a local Ray) or ``ray_address`` (a running cluster): the queries go to Ray actors that each load
-    the map once (``mapreduce.make_executor``, docs/DISTRIBUTED.md); the lines are written in the query list's
-    order as the results come back.
+    ``config``: the localizer settings (default ``LocalizerConfig()``); ``run``: the run settings (default
+    ``RunSettings()``): ``device``, and ``workers`` (a local Ray) or ``ray_address`` (a running cluster), with
+    which the queries go to Ray actors that each load the map once (``mapreduce.make_executor``,
+    docs/DISTRIBUTED.md; the lines are written in the query list's order as the results come back); the results
+    files are always replaced (never an input), so ``overwrite`` is not used.
     """
     config = config or LocalizerConfig()
-    device = resolve_device(device)
+    run = run or RunSettings()
+    device = resolve_device(run.device)
     out, images_dir = Path(out), Path(images_dir)
     try:
         query_list = read_query_list(queries)
-        _refuse_overwriting_inputs([out, *stats_paths(out)], Path(queries), Path(map_dir), images_dir,
-                                   [name for name, _ in query_list])
+        check_output_files([("--out", path) for path in (out, *stats_paths(out))],
+                           [("query list (--queries)", queries), ("map folder (--map)", map_dir),
+                            *(("query image (--images)", images_dir / name) for name, _ in query_list)])
         _require_some_images(images_dir, [name for name, _ in query_list])
         gsff_map = read_map(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
-        executor = make_executor(workers, ray_address)
+        executor = make_executor(run)
     except KeyboardInterrupt:
         logger.error("interrupted before the first query; nothing was written")
         raise
@@ -355,26 +356,6 @@ def read_query_image(path: Path) -> torch.Tensor:
     if not path.is_file():
         raise InputFileError(f"{path}: cannot read the image (missing); check --images and the query name")
     return read_image(path)
-
-
-def _refuse_overwriting_inputs(outputs: list[Path], queries: Path, map_dir: Path, images_dir: Path,
-                               names: list[str]) -> None:
-    """OutputExistsError when an output is (or resolves to) the query list, a file of the map folder or a query
-    image; InputFileError when it is a folder."""
-    inputs = [(queries, "the query list")]
-    if map_dir.is_dir():
-        inputs += [(map_dir, "the map folder")]
-        inputs += [(path, "a file of the map folder") for path in map_dir.rglob("*") if path.is_file()]
-    inputs += [(images_dir / name, "a query image") for name in names]
-    for output in outputs:
-        if output.is_dir():
-            raise InputFileError(f"--out {output}: is a folder (results {outputs[0].name}); give a file path")
-        for path, what in inputs:
-            if same_file(output, path):
-                raise OutputExistsError(
-                    f"--out {outputs[0]}: would write {output}, which is {what} ({path}); localize never "
-                    "overwrites an input: choose another --out"
-                )
 
 
 def _require_some_images(images_dir: Path, names: list[str]) -> None:

@@ -27,8 +27,8 @@ from ..adapters import load_image
 from ..build.aggregate import WeightSets, aggregate_weights, merge_weight_sets
 from ..build.refine_points import Pairs, WindowCache, WindowPart
 from ..build.register import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
+from ..config import RunSettings
 from ..devices import resolve_device
-from ..errors import InvalidConfigError
 from ..executors import FAN_IN, Executor, view_chunks
 from ..features import get_extractor
 from ..gaussians import Gaussians
@@ -166,14 +166,12 @@ class WindowFiller:
             cache.write(part)
 
 
-def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:
-    """None (the plain single-process path) unless ``workers`` (a local Ray with that many CPU workers) or
-    ``ray_address`` (a running Ray cluster, or "auto") is given; then a ``ray_backend.RayExecutor`` (the only
+def make_executor(run: RunSettings) -> Executor | None:
+    """None (the plain single-process path) unless ``run.workers`` (a local Ray with that many CPU workers) or
+    ``run.ray_address`` (a running Ray cluster, or "auto") is given; then a ``ray_backend.RayExecutor`` (the only
     place that imports Ray)."""
-    if workers is None and ray_address is None:
+    if run.workers is None and run.ray_address is None:
         return None
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InvalidConfigError(f"workers = {workers!r} must be an integer >= 1 (--workers)")
     from .ray_backend import RayExecutor
 
-    return RayExecutor(workers=workers, address=ray_address)
+    return RayExecutor(workers=run.workers, address=run.ray_address)

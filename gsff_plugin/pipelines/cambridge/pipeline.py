@@ -1,4 +1,5 @@
-"""Cambridge Landmarks end to end (after hloc's pipelines/Cambridge): prepare, build, localize, score, table.
+"""Cambridge Landmarks end to end (after hloc's pipelines/Cambridge): prepare, build, localize, score, table
+(``run``).
 
 Inputs, in the original layouts:
 - ``dataset_root/<Scene>/``: the images (``seqN/frameNNNNN.png``, about 1920x1080) and ``dataset_{train,test}.txt``;
@@ -25,6 +26,8 @@ from gsff_plugin import logger
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.hloc_io import write_query_list
 from gsff_plugin.adapters.images import image_size
+from gsff_plugin.adapters.scene_prep import require_images, scaled_camera, write_training_model
+from gsff_plugin.config import BuildConfig, LocalizerConfig, RunSettings
 from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.eval import readers
 
@@ -33,11 +36,10 @@ from ..datasets import (
     QUERY_LIST,
     PreparedScene,
     check_outputs_folder,
-    require_images,
     run_scenes,
-    scaled_camera,
+    scenes_gaussians,
     scenes_to_run,
-    write_training_model,
+    write_benchmark,
 )
 
 SCENES = ("GreatCourt", "KingsCollege", "OldHospital", "ShopFacade", "StMarysChurch")
@@ -142,23 +144,24 @@ def run(
     scenes: Iterable[str] | None = None,
     gt_dir: str | Path | None = None,
     gt_source: str = "colmap",
-    method: str = "split",
-    device: str = "auto",
-    overwrite: bool = False,
-    localizer_config=None,
-    workers: int | None = None,
-    ray_address: str | None = None,
-    **build_overrides,
+    build: BuildConfig | None = None,
+    localizer: LocalizerConfig | None = None,
+    run: RunSettings | None = None,
 ) -> dict:
-    """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
-    each; writes and returns the report of ``datasets.run_scenes``. ``scenes`` defaults to those found
-    under ``dataset_root``; ``gaussians`` is a path with ``{scene}`` or a mapping scene -> path."""
+    """Every input is checked and every scene prepared first (so that a bad input fails before any build), then
+    each scene's map is built (reused unless ``run.overwrite``), its queries localized and scored; writes and
+    returns the report of ``datasets.write_benchmark``. ``scenes`` defaults to those found under
+    ``dataset_root``; ``gaussians`` is a path with ``{scene}`` or a mapping scene -> path; ``build``,
+    ``localizer``, ``run``: the settings (defaults: the ``split`` and ``default`` presets, ``RunSettings()``)."""
+    build, localizer, run = build or BuildConfig(), localizer or LocalizerConfig(), run or RunSettings()
     if gt_source not in GT_SOURCES:
         raise InputFileError(f"unknown ground truth {gt_source!r}; use one of {', '.join(GT_SOURCES)}")
     scenes = scenes_to_run(dataset_root, scenes, SCENES)
-    outputs = Path(outputs)
-    check_outputs_folder(outputs, {"dataset": dataset_root, "gt_dir": gt_dir or Path(dataset_root) / HLOC_GT_DIR})
+    outputs, gt_dir = Path(outputs), Path(gt_dir) if gt_dir is not None else Path(dataset_root) / HLOC_GT_DIR
+    check_outputs_folder(outputs, [*((f"scene folder {scene} (--dataset)", Path(dataset_root) / scene)
+                                     for scene in scenes), ("hloc ground truth folder (--gt-dir)", gt_dir)])
+    gaussians = scenes_gaussians(gaussians, scenes)
+
     prepared = [prepare_scene(dataset_root, scene, outputs / scene, gt_dir, gt_source) for scene in scenes]
-    return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
-                      localizer_config=localizer_config, workers=workers, ray_address=ray_address,
-                      **build_overrides)
+    records, errors = run_scenes(prepared, gaussians, outputs, build, localizer, run)
+    return write_benchmark(DATASET_NAME, records, errors, outputs, build, localizer)

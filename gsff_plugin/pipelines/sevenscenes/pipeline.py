@@ -1,5 +1,5 @@
 """7Scenes end to end (after hloc's pipelines/7Scenes), scored against pseudo ground truth: prepare, build,
-localize, score, table.
+localize, score, table (``run``).
 
 Inputs, in the original layouts:
 - ``dataset_root/<scene>/``: ``seq-XX/frame-XXXXXX.{color.png,pose.txt}`` and ``TrainSplit.txt`` /
@@ -31,6 +31,8 @@ import pycolmap
 from gsff_plugin import logger
 from gsff_plugin.adapters.hloc_io import write_query_list
 from gsff_plugin.adapters.images import image_size
+from gsff_plugin.adapters.scene_prep import require_images, scaled_camera, write_reconstruction, write_training_model
+from gsff_plugin.config import BuildConfig, LocalizerConfig, RunSettings
 from gsff_plugin.errors import InputFileError, NameMismatchError
 from gsff_plugin.eval import readers
 
@@ -39,12 +41,10 @@ from ..datasets import (
     QUERY_LIST,
     PreparedScene,
     check_outputs_folder,
-    require_images,
     run_scenes,
-    scaled_camera,
+    scenes_gaussians,
     scenes_to_run,
-    write_reconstruction,
-    write_training_model,
+    write_benchmark,
 )
 
 SCENES = ("chess", "fire", "heads", "office", "pumpkin", "redkitchen", "stairs")
@@ -266,24 +266,25 @@ def run(
     train_poses: str = "auto",
     train_model: str | Path | None = None,
     train_stride: int = 1,
-    method: str = "split",
-    device: str = "auto",
-    overwrite: bool = False,
-    localizer_config=None,
-    workers: int | None = None,
-    ray_address: str | None = None,
-    **build_overrides,
+    build: BuildConfig | None = None,
+    localizer: LocalizerConfig | None = None,
+    run: RunSettings | None = None,
 ) -> dict:
-    """Prepare every scene first (so that a bad input fails before any build), then build, localize and score
-    each; writes and returns the report of ``datasets.run_scenes``. ``scenes`` defaults to those found
-    under ``dataset_root``; ``gaussians`` and ``train_model`` are paths with ``{scene}`` (or a mapping)."""
+    """Every input is checked and every scene prepared first (so that a bad input fails before any build), then
+    each scene's map is built (reused unless ``run.overwrite``), its queries localized and scored; writes and
+    returns the report of ``datasets.write_benchmark``. ``scenes`` defaults to those found under
+    ``dataset_root``; ``gaussians`` and ``train_model`` are paths with ``{scene}`` (or a mapping); ``build``,
+    ``localizer``, ``run``: the settings (defaults: the ``split`` and ``default`` presets, ``RunSettings()``)."""
+    build, localizer, run = build or BuildConfig(), localizer or LocalizerConfig(), run or RunSettings()
     scenes = scenes_to_run(dataset_root, scenes, SCENES)
     outputs = Path(outputs)
-    check_outputs_folder(outputs, {"dataset": dataset_root, "pgt": pgt_dir})
+    check_outputs_folder(outputs, [*((f"scene folder {scene} (--dataset)", Path(dataset_root) / scene)
+                                     for scene in scenes), ("pGT folder (--pgt)", pgt_dir)])
+    gaussians = scenes_gaussians(gaussians, scenes)
+
     prepared = [
         prepare_scene(dataset_root, scene, outputs / scene, pgt_dir, train_poses, train_model, train_stride)
         for scene in scenes
     ]
-    return run_scenes(DATASET_NAME, prepared, gaussians, outputs, method=method, device=device, overwrite=overwrite,
-                      localizer_config=localizer_config, workers=workers, ray_address=ray_address,
-                      **build_overrides)
+    records, errors = run_scenes(prepared, gaussians, outputs, build, localizer, run)
+    return write_benchmark(DATASET_NAME, records, errors, outputs, build, localizer)
