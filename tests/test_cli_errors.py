@@ -84,8 +84,10 @@ def interrupt(args: list[str], cwd: Path) -> tuple[int, str]:
     # its children inherit that, and Python then installs no KeyboardInterrupt handler
     process = subprocess.Popen([GSFF, *args], cwd=cwd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
-    first = process.stderr.readline()
-    assert " gsff " in first, first  # a log line of gsff's, not a Python warning
+    first = ""
+    while " gsff " not in first and process.poll() is None:  # a log line of gsff's (after progress bars)
+        first += process.stderr.readline()
+    assert " gsff " in first and "Warning" not in first, first  # not a Python warning
     time.sleep(SIGINT_AFTER_S)
     assert process.poll() is None, "the command ended before the SIGINT"
     process.send_signal(signal.SIGINT)
