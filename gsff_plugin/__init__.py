@@ -25,6 +25,7 @@ __all__ = [
     "GSFFMap",
     "LocalizationResult",
     "LocalizerConfig",
+    "RunSettings",
     "build_map",
     "localize",
     "localize_image",
@@ -38,7 +39,7 @@ def __getattr__(name: str):
     if name not in __all__:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     from .adapters.map_io import read_map
-    from .config import BuildConfig, LocalizerConfig
+    from .config import BuildConfig, LocalizerConfig, RunSettings
     from .gsff_map import GSFFMap
     from .pipelines.build import build_map
     from .pipelines.demo import run_demo
@@ -46,5 +47,5 @@ def __getattr__(name: str):
 
     api = {"read_map": read_map, "BuildConfig": BuildConfig, "GSFFMap": GSFFMap, "build_map": build_map,
            "run_demo": run_demo, "LocalizationResult": LocalizationResult, "LocalizerConfig": LocalizerConfig,
-           "localize": localize, "localize_image": localize_image}
+           "localize": localize, "localize_image": localize_image, "RunSettings": RunSettings}
     return api[name]

@@ -2,7 +2,8 @@
 
 A subcommand module defines ``register(subparsers)``, which adds its parser and sets ``func`` (a callable
 taking the parsed arguments and returning an exit code) and optionally ``add_settings`` (a callable adding the
-flags generated from its settings dataclass, ``cli.options``). Heavy imports happen inside those two, and
+flags made from the settings dataclasses: its presets', ``cli.options``' generated ones and the run settings',
+``cli.common``). Heavy imports happen inside those two, and
 ``add_settings`` runs only for the subcommand being run, so that ``gsff --help`` stays fast.
 
 Errors end in one line on stderr, never a traceback (``gsff --debug`` shows it): a :class:`GSFFError` (a mistake
