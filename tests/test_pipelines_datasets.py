@@ -508,6 +508,8 @@ def test_method_labels_durations_and_settings_on_the_command_line():
     assert parse_override("beta=1.2") == ("beta", 1.2)
     with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
         parse_override("anchors")
+    with pytest.raises(InvalidConfigError, match=r"unknown build setting\(s\) \['anchor'\]"):
+        main(["--debug", "cambridge", "--dataset", "d", "--gaussians", "g", "--outputs", "o", "--set", "anchor=4"])
 
 
 # ------------------------------------------------- end to end: the real build and localizer, a synthetic scene

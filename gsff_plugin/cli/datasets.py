@@ -80,10 +80,12 @@ def register(subparsers) -> None:
 
 
 def _settings(args) -> dict:
-    """The pipelines' ``build``, ``localizer`` and ``run`` settings of the parsed flags."""
+    """The pipelines' ``build``, ``localizer`` and ``run`` settings of the parsed flags (``--set`` replaces fields of
+    the build preset; an unknown one is an InvalidConfigError naming the known ones)."""
     from ..config import BuildConfig, LocalizerConfig
 
-    return dict(build=BuildConfig.preset(args.preset, **dict(args.overrides)),
+    build = BuildConfig.from_dict({**BuildConfig.preset(args.preset).to_dict(), **dict(args.overrides)})
+    return dict(build=build,
                 localizer=LocalizerConfig.preset(args.localizer_preset), run=run_settings(args))
 
 
