@@ -89,11 +89,12 @@ def tiny_scene_dir(small_scene, tmp_path_factory):
     return scene_dir
 
 
-def build(scene_dir, out, **kwargs):
+def build(scene_dir, out, workers=None, executor=None, **settings):
+    from gsff_plugin.config import BuildConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
 
-    return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out, device="cpu",
-                     **kwargs)
+    return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out,
+                     config=BuildConfig(**settings), run=RunSettings(device="cpu", workers=workers), executor=executor)
 
 
 @pytest.fixture(scope="module")
@@ -156,23 +157,15 @@ def test_make_executor_without_ray_installed_is_one_line_saying_how_to_install_i
     """ray_backend (and the pipelines that import it) load without Ray; asking for workers says what to install."""
     script = (
         "import sys\nsys.modules['ray'] = None  # import ray raises ImportError\n"
+        "from gsff_plugin.config import RunSettings\n"
         "from gsff_plugin.errors import GSFFError\n"
         "from gsff_plugin.pipelines import build, localize, ray_backend\n"
-        "assert ray_backend.make_executor() is None\n"
-        "try:\n    ray_backend.make_executor(workers=2)\nexcept GSFFError as error:\n    print(error)\n"
+        "assert ray_backend.make_executor(RunSettings()) is None\n"
+        "try:\n    ray_backend.make_executor(RunSettings(workers=2))\nexcept GSFFError as error:\n    print(error)\n"
     )
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True, timeout=300)
     assert out.stdout == ("--workers / --ray-address need Ray: pip install 'gsff-plugin[distributed]' (or pip "
                           "install 'ray>=2.40')\n")
-
-
-@pytest.mark.parametrize("workers", [0, -1, 1.5, True, "2"])
-def test_make_executor_refuses_a_worker_count_that_is_not_a_positive_integer(workers):
-    from gsff_plugin.errors import InvalidConfigError
-    from gsff_plugin.pipelines.ray_backend import make_executor
-
-    with pytest.raises(InvalidConfigError, match=r"^workers = .* must be an integer >= 1 \(--workers\)$"):
-        make_executor(workers=workers)
 
 
 # ----- Ray (skipped without the distributed extra; conftest's local_ray) -----
@@ -337,7 +330,7 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
 
     from gsff_plugin.adapters import read_results
 
-    from gsff_plugin.config import LocalizerConfig
+    from gsff_plugin.config import LocalizerConfig, RunSettings
     from gsff_plugin.pipelines.localize import localize
 
     map_dir, _ = tiny_reference_dir
@@ -351,8 +344,9 @@ def test_localization_on_ray_actors_gives_the_same_poses_in_query_order(local_ra
         out = tmp_path / label / "results.txt"
         out.parent.mkdir()
         # the gate is off: the tiny 160x120 scene's queries have too few inliers to pass it (26 and 60 < 70)
-        results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out, device="cpu",
-                           workers=workers, config=LocalizerConfig(confidence_gate=False))
+        results = localize(map_dir, tmp_path / "queries.txt", tiny_scene_dir / "images", out,
+                           config=LocalizerConfig(confidence_gate=False),
+                           run=RunSettings(device="cpu", workers=workers))
         assert [r.name for r in results] == names
         stats = [json.loads(line) for line in (out.parent / "results_stats.jsonl").read_text().splitlines()]
         assert [s["name"] for s in stats] == names
@@ -368,7 +362,7 @@ def test_a_default_build_never_imports_ray(tiny_scene_dir, tmp_path):
         "import sys\nfrom gsff_plugin.cli import main\n"
         f"code = main(['--quiet', 'build', '--colmap', r'{tiny_scene_dir / 'sparse'}', '--images', "
         f"r'{tiny_scene_dir / 'images'}', '--gaussians', r'{tiny_scene_dir / 'gaussians.ply'}', '--out', "
-        f"r'{tmp_path / 'map'}', '--method', 'plug-fast', '--device', 'cpu'])\n"
+        f"r'{tmp_path / 'map'}', '--preset', 'plug-fast', '--device', 'cpu'])\n"
         "ray = sorted(m for m in sys.modules if m.split('.')[0] == 'ray')\n"
         "assert code == 0 and not ray, ray\n"
     )

@@ -24,10 +24,10 @@ from ..adapters.atomic import atomic_write_text
 from ..adapters.hloc_io import read_query_list, result_line
 from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
-from ..adapters.outputs import same_file
-from ..config import LOCALIZER_PRESETS, LocalizerConfig
+from ..adapters.outputs import check_output_files
+from ..config import LOCALIZER_PRESETS, LocalizerConfig, RunSettings
 from ..devices import resolve_device
-from ..errors import GSFFError, InputFileError, InvalidConfigError, MapFormatError, OutputExistsError
+from ..errors import GSFFError, InputFileError, InvalidConfigError, MapFormatError
 from ..executors import LocalExecutor
 from ..features import get_extractor
 from ..gsff_map import GSFFMap
@@ -42,18 +42,18 @@ confs: dict[str, dict[str, Any]] = {name: dataclasses.asdict(preset) for name, p
 
 
 def main(conf: dict[str, Any], map_dir: str | Path, queries: str | Path, images_dir: str | Path,
-         results: str | Path, device: str = "auto", workers: int | None = None,
-         ray_address: str | None = None) -> Path:
+         results: str | Path, run: RunSettings | None = None) -> Path:
     """hloc-style entry point (as ``hloc.localize_sfm.main``): ``localize`` the queries of the hloc query list
     ``queries`` (images under ``images_dir``) against the map folder ``map_dir`` with the settings ``conf`` (a
     dict of ``LocalizerConfig`` fields, such as ``confs["default"]``; missing fields keep their defaults) and
-    return the hloc results path ``results`` (its ``_stats.jsonl`` and ``_summary.json`` beside it)."""
+    return the hloc results path ``results`` (its ``_stats.jsonl`` and ``_summary.json`` beside it); ``run``: as
+    ``localize``'s."""
     fields = {field.name for field in dataclasses.fields(LocalizerConfig)}
     unknown = sorted(set(conf) - fields)
     if unknown:
         raise InvalidConfigError(f"conf: unknown LocalizerConfig field(s) {', '.join(unknown)}; use fields of "
                                  "LocalizerConfig, such as those of gsff_plugin.pipelines.localize.confs['default']")
-    localize(map_dir, queries, images_dir, results, LocalizerConfig(**conf), device, workers, ray_address)
+    localize(map_dir, queries, images_dir, results, LocalizerConfig(**conf), run)
     return Path(results)
 
 
@@ -63,9 +63,7 @@ def localize(
     images_dir: str | Path,
     out: str | Path,
     config: LocalizerConfig | None = None,
-    device: str = "auto",
-    workers: int | None = None,
-    ray_address: str | None = None,
+    run: RunSettings | None = None,
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
@@ -74,22 +72,26 @@ def localize(
     any reason (its exception included) is a stats line with its reason and a warning, and the batch goes on.
     Ctrl-C stops it with what is written (and the summary so far), then re-raises ``KeyboardInterrupt``. Before
     any work: outputs that are inputs, a wrong images folder and a map the extractor cannot match are errors.
-    The queries run on ``QueryLocalizer`` actors (``Executor.actor_map``), each reading the map folder once: one
-    in this process, or with ``workers`` (a local Ray) or ``ray_address`` (a running cluster) one per Ray worker
-    (``ray_backend.make_executor``, docs/DISTRIBUTED.md); the lines are written in the query list's order as the
-    results come back. ``device``: auto | cpu | cuda[:N], resolved here (and on each worker).
+    ``config``: the localizer settings (default ``LocalizerConfig()``); ``run``: the run settings (default
+    ``RunSettings()``; its ``overwrite`` is not used: the results files are always replaced, never an input). The
+    queries run on ``QueryLocalizer`` actors (``Executor.actor_map``), each reading the map folder once: one in
+    this process, or with ``run.workers`` (a local Ray) or ``run.ray_address`` (a running cluster) one per Ray
+    worker (``ray_backend.make_executor``, docs/DISTRIBUTED.md); the lines are written in the query list's order
+    as the results come back. ``run.device``: auto | cpu | cuda[:N], resolved here (and on each worker).
     """
     config = config or LocalizerConfig()
-    device = resolve_device(device)
+    run = run or RunSettings()
+    device = resolve_device(run.device)
     out, images_dir = Path(out), Path(images_dir)
     try:
         query_list = read_query_list(queries)
-        _refuse_overwriting_inputs([out, *stats_paths(out)], Path(queries), Path(map_dir), images_dir,
-                                   [name for name, _ in query_list])
+        check_output_files([("--out", path) for path in (out, *stats_paths(out))],
+                           [("query list (--queries)", queries), ("map folder (--map)", map_dir),
+                            *(("query image (--images)", images_dir / name) for name, _ in query_list)])
         _require_some_images(images_dir, [name for name, _ in query_list])
         gsff_map = read_map(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
-        executor = make_executor(workers, ray_address) or LocalExecutor()
+        executor = make_executor(run) or LocalExecutor()
     except KeyboardInterrupt:
         logger.error("interrupted before the first query; nothing was written")
         raise
@@ -128,24 +130,6 @@ def _write_batch(outcomes: Iterator[LocalizationResult], out: Path, results: lis
             results.append(result)
 
 
-def _refuse_overwriting_inputs(outputs: list[Path], queries: Path, map_dir: Path, images_dir: Path,
-                               names: list[str]) -> None:
-    """OutputExistsError when an output is (or resolves to) the query list, a file of the map folder or a query
-    image; InputFileError when it is a folder."""
-    inputs = [(queries, "the query list")]
-    if map_dir.is_dir():
-        inputs += [(map_dir, "the map folder")]
-        inputs += [(path, "a file of the map folder") for path in map_dir.rglob("*") if path.is_file()]
-    inputs += [(images_dir / name, "a query image") for name in names]
-    for output in outputs:
-        if output.is_dir():
-            raise InputFileError(f"--out {output}: is a folder (results {outputs[0].name}); give a file path")
-        for path, what in inputs:
-            if same_file(output, path):
-                raise OutputExistsError(
-                    f"--out {outputs[0]}: would write {output}, which is {what} ({path}); localize never "
-                    "overwrites an input: choose another --out"
-                )
 
 
 def _require_some_images(images_dir: Path, names: list[str]) -> None:

@@ -15,7 +15,8 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from ..errors import GSFFError, InvalidConfigError
+from ..config import RunSettings
+from ..errors import GSFFError
 from ..executors import FAN_IN, Executor, tree_reduce
 from ..progress import progress
 
@@ -106,12 +107,10 @@ class RayExecutor:
                 self.ray.kill(a)
 
 
-def make_executor(workers: int | None = None, ray_address: str | None = None) -> Executor | None:
-    """None (the plain single-process path) unless ``workers`` (a local Ray with that many CPU workers) or
-    ``ray_address`` (a running Ray cluster, or "auto") is given; then a ``RayExecutor`` (Ray imported then; a
-    GSFFError saying how to install it if it is missing). ``workers`` must be an integer >= 1."""
-    if workers is None and ray_address is None:
+def make_executor(run: RunSettings) -> Executor | None:
+    """None (the plain single-process path) unless ``run.workers`` (a local Ray with that many CPU workers) or
+    ``run.ray_address`` (a running Ray cluster, or "auto") is given; then a ``RayExecutor`` (Ray imported then; a
+    GSFFError saying how to install it if it is missing)."""
+    if run.workers is None and run.ray_address is None:
         return None
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise InvalidConfigError(f"workers = {workers!r} must be an integer >= 1 (--workers)")
-    return RayExecutor(workers=workers, address=ray_address)
+    return RayExecutor(workers=run.workers, address=run.ray_address)
