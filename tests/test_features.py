@@ -11,7 +11,6 @@ import torch
 import torch.nn.functional as F
 from shared_data import LUND, needs_lund
 
-from gsff_plugin import features
 from gsff_plugin.errors import ExtractorError
 from gsff_plugin.features import (
     DEFAULT_EXTRACTOR,
@@ -19,6 +18,7 @@ from gsff_plugin.features import (
     fast_bfloat16_cpu,
     get_extractor,
     register_extractor,
+    registry,
 )
 from gsff_plugin.query.match import match_descriptors
 
@@ -76,7 +76,7 @@ def test_weights_load_from_the_wheel_with_no_network(monkeypatch):
 
     monkeypatch.setattr(torch, "load", spy)
     for name in ("aliked-n16", "disk"):
-        extractor = features._FACTORIES[name](torch.device("cpu"))  # not the cache: really load
+        extractor = registry._FACTORIES[name](torch.device("cpu"))  # not the cache: really load
         assert extractor.name == name
     assert [path.name for path in loaded] == ["aliked-n16.pth", "disk-depth-save.pth"]
     for path in loaded:

@@ -12,8 +12,8 @@ import functools
 
 import torch
 
-from . import register_extractor
 from .base import Extractor, Keypoints, packaged_weights, sort_by_score
+from .registry import register_extractor
 
 VARIANTS = {"aliked-t16": 64, "aliked-n16": 128, "aliked-n32": 128}
 """Shipped ALIKED variants and their descriptor lengths."""

@@ -24,8 +24,8 @@ import copy
 import torch
 import torch.nn.functional as F
 
-from . import register_extractor
 from .base import Extractor, Keypoints, packaged_weights, sample_dense, sort_by_score
+from .registry import register_extractor
 
 WEIGHTS = "disk-depth-save.pth"
 NMS_WINDOW = 5
