@@ -327,8 +327,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
     if expected_extractor is not None and extractor != expected_extractor:
         raise MapFormatError(
             f"{folder}: the map was built with extractor {extractor!r}, but {expected_extractor!r} was asked "
-            "for; "
-            f"use --features {extractor} or rebuild the map with --features {expected_extractor}"
+            f"for; use {extractor} or rebuild the map with gsff build --extractor {expected_extractor}"
         )
     descriptors = arrays["descriptors"].astype(np.float32)
     if descriptors.ndim == 2 and len(descriptors):

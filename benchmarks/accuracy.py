@@ -4,7 +4,7 @@ Rows (one extractor, one localizer and one RANSAC setting for all; by default th
 sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer sparse``;
 ``--features disk --sample-at centre --localizer default`` measures the project's defaults instead):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
-- SplitGS-Loc + point refinement (``split-refine``): ``split`` with ``refine_points`` on (``point_refinement``);
+- SplitGS-Loc + point refinement (``split-refine``): ``split`` with ``refine_points.enabled`` (``build.refine_points``);
 - Projection+Average (paper Table 3b): ``build_map(selector="proj-avg")`` at PlugGS-Loc's anchor budget;
 - NN upsampling (paper Table 3b): ``build_map(selector="nn-upsampling")`` with anchors = SplitGS-Loc's map points / 4
   on the same scene (each chosen parent brings itself and 3 midpoints): maps of about equal size;
@@ -168,18 +168,19 @@ def prepare(spec: SceneSpec, work: Path, extractor: str, data: Path) -> list[Sce
 
 def row_config(row: str, features: str, **overrides) -> BuildConfig:
     """The build configuration of a Gaussian row (the SfM row has its own ``SfMConfig``). NN upsampling without
-    an ``anchors`` override takes 3/4 of SplitGS-Loc's (the suite passes SplitGS-Loc's map points / 4).
-    Features are sampled at the paper's argmax pixels unless ``sample_at`` is overridden."""
-    overrides.setdefault("sample_at", "argmax")
+    a ``select.anchors`` override takes 3/4 of SplitGS-Loc's (the suite passes SplitGS-Loc's map points / 4).
+    Features are sampled at the paper's argmax pixels unless ``register.sample_at`` is overridden."""
+    overrides.setdefault("register.sample_at", "argmax")
+    overrides["register.extractor"] = features
     if row in ("split", "plug"):
-        return BuildConfig.preset(row, extractor=features, **{"refine_points": False, **overrides})
+        return BuildConfig.preset(row, **{"refine_points.enabled": False, **overrides})
     if row == "split-refine":
-        return BuildConfig.preset("split", extractor=features, **{**overrides, "refine_points": True})
+        return BuildConfig.preset("split", **{**overrides, "refine_points.enabled": True})
     if row == "proj-avg":
-        return BuildConfig.preset("plug", extractor=features, **overrides)
+        return BuildConfig.preset("plug", **overrides)
     if row == "nn-upsampling":
-        overrides.setdefault("anchors", 3 * BuildConfig.preset("split").anchors // 4)
-        return BuildConfig.preset("split", extractor=features, **overrides)
+        overrides.setdefault("select.anchors", 3 * BuildConfig.preset("split").select.anchors // 4)
+        return BuildConfig.preset("split", **overrides)
     raise ValueError(f"row {row!r} has no BuildConfig")
 
 
@@ -194,8 +195,8 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, extractor
                              work / "maps" / scene.name / (map_name or row), device=device, overwrite=True,
                              config=config, selector=None if row in ("split", "split-refine", "plug") else row)
         return gsff_map, float(gsff_map.stats["total_seconds"])
-    views = load_views(scene.colmap_dir, scene.images_dir, max_size=BuildConfig().max_size)
-    gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), extractor, BuildConfig().max_size,
+    views = load_views(scene.colmap_dir, scene.images_dir, max_size=BuildConfig().register.max_size)
+    gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), extractor, BuildConfig().register.max_size,
                              SfMConfig())
     return gsff_map, time.perf_counter() - start
 
@@ -403,12 +404,12 @@ def sweep_configs() -> list[tuple[str, str, BuildConfig | None, dict]]:
     """(series, row, config, swept values) of the map-capacity (paper Fig. 5c), tau and beta sweeps."""
     items = []
     for power in (13, 14, 15):
-        items.append(("capacity", "split", {"anchors": 2**power}))
-        items.append(("capacity", "plug", {"anchors": 3 * 2**power}))
+        items.append(("capacity", "split", {"select.anchors": 2**power}))
+        items.append(("capacity", "plug", {"select.anchors": 3 * 2**power}))
     for tau in (0.01, 0.05, 0.1, 0.2):
-        items += [("tau", "split", {"tau": tau}), ("tau", "plug", {"tau": tau})]
+        items += [("tau", "split", {"aggregate.tau": tau}), ("tau", "plug", {"aggregate.tau": tau})]
     for beta in (0.5, 1.0, 1.4):
-        items.append(("beta", "split", {"beta": beta}))
+        items.append(("beta", "split", {"split.beta": beta}))
     return items
 
 
@@ -418,8 +419,8 @@ def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfi
     done: dict[tuple, dict] = {}
     rows = []
     for series, row, values in sweep_configs():
-        config = row_config(row, args.features, **{"sample_at": args.sample_at, "precision": args.precision,
-                                                    **values})
+        config = row_config(row, args.features, **{"register.sample_at": args.sample_at,
+                                                    "register.precision": args.precision, **values})
         key = (row, config)
         if key not in done:
             logger.info("sweep %s: %s %s", series, row, values)
@@ -504,9 +505,9 @@ def main() -> None:
             results[spec.name] = []
             for row in args.rows:
                 split = [e for e in results[spec.name] if e["row"] == "split"]
-                overrides = {"sample_at": args.sample_at, "precision": args.precision}
+                overrides = {"register.sample_at": args.sample_at, "register.precision": args.precision}
                 if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent
-                    overrides["anchors"] = max(1, round(split[0]["map_points"] / 4))
+                    overrides["select.anchors"] = max(1, round(split[0]["map_points"] / 4))
                 config = None if row == "sfm" else row_config(row, args.features, **overrides)
                 clock = time.perf_counter()
                 results[spec.name].append(run_row(row, scenes, config, localizer, args.work,

@@ -1,6 +1,7 @@
-"""Map-building settings: a frozen dataclass with named presets, saved with every map (``build.json``).
+"""Settings of a map build and of the localizer: frozen dataclasses with named presets.
 
-Presets (``BuildConfig.preset(name, **overrides)``):
+``BuildConfig`` composes the build stages' own settings (each beside its stage in ``gsff_plugin.build``) and is
+saved with every map (``build.json``). Presets (``BuildConfig.preset(name, **overrides)``):
 - ``split``: SplitGS-Loc as in the paper: tau 0.1, beta 1.4, 2 x 16384 anchors on parent centres, k 32.
 - ``plug``: PlugGS-Loc: tau 0.1, 16384 anchors, k 32 (beta unused).
 - ``split-fast`` / ``plug-fast``: the same method with a lighter feature extractor and a 480 px working size
@@ -13,174 +14,111 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from .build.refine_points import RefineSettings
-from .build.register import SAMPLE_AT
-from .build.split import check_beta
+from .build.aggregate import AggregateSettings
+from .build.refine_points import RefinePointsSettings
+from .build.register import RegisterSettings
+from .build.select import METHODS, SelectSettings
+from .build.split import SplitSettings
 from .errors import InvalidConfigError
-from .features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
-from .features.base import MIN_IMAGE_SIZE
+from .features import PRECISIONS
 from .query.refine import MAX_POINTS
-from .raster.weights import BACKENDS
+from .settings import check_choice, check_integers, check_number, knobs, nested_class, replace_knobs
 
-METHODS = ("split", "plug")
 PLUG_ANCHORS = 16384
 """STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
-MIN_MAX_SIZE = 2 * MIN_IMAGE_SIZE
-"""Smallest working resolution (longest edge, px) a build accepts: the extractors describe images of at least
-MIN_IMAGE_SIZE px a side (measured: 24 px works at 4:3, 16 px fails), which this keeps up to a 2:1 aspect;
-``build.check_inputs`` checks each view's short side."""
-
-
-def check_integers(config: Any, low: dict[str, int | None]) -> None:
-    """Raise InvalidConfigError unless each named field of ``config`` is an int (not a bool, not 2.5) and, where
-    ``low[name]`` is not None, at least that. The one integer check of every settings dataclass."""
-    for name, minimum in low.items():
-        value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be an integer")
-        if minimum is not None and value < minimum:
-            raise InvalidConfigError(f"{type(config).__name__}.{name} = {value!r} must be an integer >= {minimum}")
-
-
-def check_number(config: Any, name: str, low: float, high: float, what: str, above_low: bool = False) -> None:
-    """Raise InvalidConfigError unless the field ``name`` of ``config`` is a finite number (not a bool) in
-    [low, high], or in (low, high] with ``above_low``; ``what`` says the range in the message. The one number
-    check of every settings dataclass, beside ``check_integers``."""
-    value = getattr(config, name)
-    if (isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value)
-            or not low <= value <= high or (above_low and value == low)):
-        raise InvalidConfigError(f"{name} = {value!r} must be {what}")
+RUN_RECORD = ("device", "package_version", "selector")
+"""What ``build.json``'s config holds beside the settings: where the build ran, with which package, and the
+baseline that chose the map Gaussians (``pipelines.build.build_map(selector=...)``; None: the method's own)."""
+FLAT_NAMES = {
+    "tau": "aggregate.tau", "backend": "aggregate.backend", "beta": "split.beta", "anchors": "select.anchors",
+    "k": "select.k", "seed": "select.seed", "extractor": "register.extractor", "sample_at": "register.sample_at",
+    "precision": "register.precision", "max_size": "register.max_size", "refine_points": "refine_points.enabled",
+    **{f"refine_{name}": f"refine_points.{name}" for name in ("views", "radius", "min_score", "min_views",
+                                                              "max_residual", "move_scale", "memory_mb",
+                                                              "spill_mb")},
+}
+"""The flat names of the settings in the ``build.json`` of maps built before the stage settings (read by
+``BuildConfig.from_dict``)."""
 
 
 @dataclass(frozen=True)
 class BuildConfig:
-    """Settings of one map build. Each field's ``metadata["help"]`` says what it sets (and is the help of its
-    ``gsff build`` flag, ``cli.options``). ``sample_at``: "centre" is the projection of the Gaussian's centre,
-    the map point, which the localizer's dense refinement compares against; see ``registration`` and
-    docs/RESULTS.md for the comparison with the paper's argmax pixel.
+    """Settings of one map build: the method, each stage's settings, and the frame check.
+
+    A knob is named ``stage.knob`` (``select.anchors``, ``refine_points.radius``): in ``preset`` and ``with_``
+    overrides, ``gsff ... --set`` and ``to_dict``; its ``gsff build`` flag is ``--knob`` (the point refinement's
+    ``--refine-points-knob``, its switch ``--refine-points``; ``cli.options``). Each field's
+    ``metadata["help"]`` says what it sets.
     """
 
     method: str = field(default="split", metadata={"help": "split (SplitGS-Loc) or plug (PlugGS-Loc)",
                                                    "choices": METHODS})
-    tau: float = field(default=0.1, metadata={"help": "composition-weight threshold in (0, 1]"})
-    beta: float = field(default=1.4, metadata={
-        "help": "side offset of the split children in major-axis scales, in (0, sqrt 3)"})
-    anchors: int = field(default=2 * PLUG_ANCHORS, metadata={
-        "help": f"random anchors of the sampling, drawn among parents for split (plug presets: {PLUG_ANCHORS})"})
-    k: int = field(default=32, metadata={"help": "Gaussians per anchor group"})
-    seed: int = field(default=0, metadata={"help": "seed of the anchor draw"})
-    max_size: int = field(default=640, metadata={"help": "longest image edge of the working resolution, px"})
-    extractor: str = field(default=DEFAULT_EXTRACTOR, metadata={
-        "help": "feature extractor (gsff_plugin.features)", "flag": "--features", "choices": available_extractors})
-    backend: str = field(default="auto", metadata={
-        "help": "rasterizer backend (auto picks by device)", "choices": BACKENDS})
-    sample_at: str = field(default="auto", metadata={
-        "help": "where each view's feature is sampled: the projected Gaussian centre, the paper's argmax pixel, "
-                "or auto (centre with extractors whose maps get refined, such as DISK, else argmax)",
-        "choices": ("auto", *SAMPLE_AT)})
-    precision: str = field(default="auto", metadata={
-        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX: registration "
-                "2.4x faster, the same accuracy on 55 snowmiku queries, docs/THROUGHPUT.md; else float32)",
-        "choices": PRECISIONS})
+    split: SplitSettings = field(default_factory=SplitSettings)
+    aggregate: AggregateSettings = field(default_factory=AggregateSettings)
+    select: SelectSettings = field(default_factory=SelectSettings)
+    register: RegisterSettings = field(default_factory=RegisterSettings)
+    refine_points: RefinePointsSettings = field(default_factory=RefinePointsSettings, metadata={
+        "flag_prefix": "refine-points"})
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})
-    refine_points: bool | None = field(default=None, metadata={
-        "help": "move each map point to where its descriptor is found in its training views (feature-metric "
-                "triangulation, point_refinement; needs dense descriptors, DISK)", "bool": True,
-        "default_text": "on with extractors that have dense descriptors, such as DISK"})
-    refine_views: int = field(default=8, metadata={
-        "help": "point refinement: views searched per point, those of its largest composition weights"})
-    refine_radius: int = field(default=3, metadata={
-        "help": "point refinement: search window half-size around the centre's projection, px"})
-    refine_min_score: float = field(default=0.75, metadata={
-        "help": "point refinement: smallest cosine of a found observation"})
-    refine_min_views: int = field(default=3, metadata={
-        "help": "point refinement: observations a point needs to be triangulated (fewer: it keeps its centre)"})
-    refine_max_residual: float = field(default=1.0, metadata={
-        "help": "point refinement: largest reprojection error of a kept observation, px"})
-    refine_move_scale: float = field(default=3.0, metadata={
-        "help": "point refinement: largest move, in units of the Gaussian's largest standard deviation"})
-    refine_memory_mb: int = field(default=2048, metadata={
-        "help": "point refinement: memory budget of the cached descriptor windows, MB (the windows beyond it go "
-                "to temporary files, --refine-spill-mb)"})
-    refine_spill_mb: int = field(default=16384, metadata={
-        "help": "point refinement: most MB of descriptor windows written to temporary files (TMPDIR, deleted after "
-                "the stage) instead of more passes of the extractor over the views; 0: never"})
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise InvalidConfigError(f"method = {self.method!r} is unknown; use one of {', '.join(METHODS)}")
-        if not 0.0 < self.tau <= 1.0:
-            raise InvalidConfigError(f"tau = {self.tau} is outside (0, 1]; the paper uses 0.1")
-        check_beta(self.beta)
-        check_integers(self, {"anchors": 1, "k": 1, "max_size": 1, "seed": None})
-        if self.max_size < MIN_MAX_SIZE:
-            raise InvalidConfigError(
-                f"max_size = {self.max_size} px is too small to rasterize and describe the views; use at least "
-                f"{MIN_MAX_SIZE} (the default is 640)"
-            )
+        check_choice(self, "method", METHODS)
+        for stage in fields(self):
+            inner = nested_class(stage)
+            if inner is not None and not isinstance(getattr(self, stage.name), inner):
+                raise InvalidConfigError(f"{stage.name} = {getattr(self, stage.name)!r} must be a {inner.__name__}")
         if not isinstance(self.allow_misaligned, bool):
             raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
-        check_integers(self, {"refine_views": 1, "refine_radius": 1, "refine_min_views": 2, "refine_memory_mb": 1,
-                              "refine_spill_mb": 0})
-        if self.refine_points is not None and not isinstance(self.refine_points, bool):
-            raise InvalidConfigError(f"refine_points = {self.refine_points!r} must be True, False or None (auto)")
-        for name in ("refine_min_score", "refine_max_residual", "refine_move_scale"):
-            check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
-        if self.sample_at not in ("auto", *SAMPLE_AT):
-            raise InvalidConfigError(
-                f"sample_at = {self.sample_at!r} is unknown; use one of auto, {', '.join(SAMPLE_AT)}"
-            )
-        if self.precision not in PRECISIONS:
-            raise InvalidConfigError(f"precision = {self.precision!r} is unknown; use one of {', '.join(PRECISIONS)}")
-        for name in ("extractor", "backend"):
-            value = getattr(self, name)
-            if not isinstance(value, str) or not value:
-                raise InvalidConfigError(f"{name} = {value!r} must be a non-empty name")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> BuildConfig:
-        """The named preset (``split``, ``plug``, ``split-fast``, ``plug-fast``) with some fields replaced."""
-        return _preset(PRESETS, name, overrides)
+        """The named preset (``split``, ``plug``, ``split-fast``, ``plug-fast``) with some knobs replaced
+        (``with_``): ``BuildConfig.preset("plug", select={"anchors": 60}, allow_misaligned=True)``."""
+        return _preset(PRESETS, name, {}).with_(**overrides)
+
+    def with_(self, **overrides: Any) -> BuildConfig:
+        """This config with some knobs replaced: ``method="plug"``, a stage's knobs as a dict
+        (``select={"anchors": 60}``, the stage's others kept), a whole stage (``select=SelectSettings(...)``),
+        or dotted names (``**{"select.anchors": 60}``, the names of ``--set``). InvalidConfigError for an
+        unknown name."""
+        return replace_knobs(self, overrides)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-ready dict of every field."""
+        """Plain JSON-ready nested dict: ``{"method": ..., "split": {"beta": ...}, ...}``."""
         return asdict(self)
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> BuildConfig:
-        """Inverse of ``to_dict``; unknown keys are an error, missing keys take the defaults."""
-        known = {f.name for f in fields(BuildConfig)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise InvalidConfigError(f"unknown build setting(s) {unknown}; known settings: {sorted(known)}")
-        return BuildConfig(**values)
-
-    def refines_points(self, has_dense_descriptors: bool) -> bool:
-        """Whether the build runs the point refinement with an extractor that has (or has not) dense
-        descriptors: ``refine_points``, or where it is None (auto) whether it has them."""
-        return has_dense_descriptors if self.refine_points is None else self.refine_points
-
-    def refine_settings(self) -> RefineSettings:
-        """The point refinement's settings (the ``refine_*`` fields)."""
-        return RefineSettings(
-            views=self.refine_views, radius=self.refine_radius, min_score=self.refine_min_score,
-            min_views=self.refine_min_views, max_residual=self.refine_max_residual,
-            move_scale=self.refine_move_scale, memory_mb=self.refine_memory_mb,
-            spill_mb=self.refine_spill_mb,
-        )
+        """Inverse of ``to_dict``, also of a map's ``build.json`` config (``RUN_RECORD`` keys are skipped) and of
+        the flat dict of maps built before the stage settings (``FLAT_NAMES``). Missing knobs take the defaults;
+        unknown names are an error."""
+        named = {FLAT_NAMES[key] if key in FLAT_NAMES and not isinstance(value, dict) else key: value
+                 for key, value in values.items() if key not in RUN_RECORD}
+        return BuildConfig().with_(**named)
 
     def __str__(self) -> str:
-        width = max(len(f.name) for f in fields(self))
-        return "\n".join(f"{f.name:>{width}}: {getattr(self, f.name)}" for f in fields(self))
+        names = [name for name, _ in knobs(BuildConfig)]
+        width = max(len(name) for name in names)
+        values = {name: value for name, value in _flatten(self.to_dict())}
+        return "\n".join(f"{name:>{width}}: {values[name]}" for name in names)
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``("stage.knob", value)`` of a nested dict."""
+    found = []
+    for key, value in values.items():
+        found += _flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else [(prefix + key, value)]
+    return found
 
 
 PRESETS: dict[str, BuildConfig] = {
-    "split": BuildConfig(method="split", anchors=2 * PLUG_ANCHORS),
-    "plug": BuildConfig(method="plug", anchors=PLUG_ANCHORS),
-    "split-fast": BuildConfig(method="split", anchors=2 * PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
-    "plug-fast": BuildConfig(method="plug", anchors=PLUG_ANCHORS, extractor="aliked-t16", max_size=480),
+    "split": BuildConfig(method="split"),
+    "plug": BuildConfig(method="plug", select=SelectSettings(anchors=PLUG_ANCHORS)),
+    "split-fast": BuildConfig(method="split", register=RegisterSettings(extractor="aliked-t16", max_size=480)),
+    "plug-fast": BuildConfig(method="plug", select=SelectSettings(anchors=PLUG_ANCHORS),
+                             register=RegisterSettings(extractor="aliked-t16", max_size=480)),
 }
 
 

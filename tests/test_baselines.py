@@ -11,6 +11,8 @@ from shared_data import REAL as DATA
 
 from gsff_plugin.baselines import nn_upsample, projection_hits, select_projection_average
 from gsff_plugin.baselines.nn_upsampling import neighbour_indices, select_nn_upsampled
+from gsff_plugin.build.aggregate import AggregateSettings
+from gsff_plugin.build.select import SelectSettings
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features import Keypoints
 from gsff_plugin.gaussians import Gaussians
@@ -110,7 +112,7 @@ def test_projection_average_uniform_mean_without_occlusion():
     behind = 2.0 * near[:1] - views[1].camera_center  # on the same ray as near[0], twice as far: occluded
     away = np.array([[0.0, 0.0, -5.0]])  # behind every camera
     gaussians = gaussians_at(np.concatenate([near, behind, away]))
-    config = BuildConfig(method="plug", anchors=100, k=1)
+    config = BuildConfig(method="plug", select=SelectSettings(anchors=100, k=1))
     selection = select_projection_average(gaussians, views, config)
     assert selection.input_ids.tolist() == list(range(13))  # every seen Gaussian, the one behind all not
     gsff_map = map_from_selection(
@@ -145,12 +147,13 @@ def test_auto_sampling_follows_the_extractor():
     views = [look_view(f"v{i}", [0.4 * i, 0, 0]) for i in range(2)]
     near = back_project(views[0], np.array([[10.3, 7.8], [30.6, 20.2]]), [2.0, 2.5])
     gaussians = gaussians_at(near)
-    selection = select_projection_average(gaussians, views, BuildConfig(method="plug", anchors=100, k=1))
+    config = BuildConfig(method="plug", select=SelectSettings(anchors=100, k=1))
+    selection = select_projection_average(gaussians, views, config)
     images = fake_image({v.name: i for i, v in enumerate(views)})
     xyz = gaussians.means.double().numpy()
     for extractor, expected in ((FakeExtractor(), "argmax"), (DenseFakeExtractor(), "centre")):
         gsff_map = map_from_selection(selection, views, extractor, images, {}, 64)
-        assert gsff_map.config["sample_at"] == expected
+        assert gsff_map.config["register"]["sample_at"] == expected
         for row, gaussian in enumerate(selection.input_ids.tolist()):
             features = []
             for index, view in enumerate(views):
@@ -170,7 +173,8 @@ def test_projection_average_score_is_the_view_count():
     counts = np.array([sum(
         (0 <= project(v, gaussians.means.double().numpy()[i : i + 1])[0, 0] < W) for v in views
     ) for i in range(10)])
-    selection = select_projection_average(gaussians, views, BuildConfig(method="plug", anchors=1, k=10))
+    config = BuildConfig(method="plug", select=SelectSettings(anchors=1, k=10))
+    selection = select_projection_average(gaussians, views, config)
     seen = np.nonzero(counts > 0)[0]
     best = seen[np.argmax(counts[seen])]  # ties go to the lower index
     assert selection.input_ids.tolist() == [best]
@@ -205,7 +209,8 @@ def test_select_nn_upsampled_keeps_whole_groups_of_survivors():
     surface = np.concatenate([grid, np.full((20, 1), 3.0)], axis=1)
     hidden = np.array([[0.0, 0.0, -4.0]])  # behind the camera: no weight, dropped by the pre-filter
     gaussians = gaussians_at(np.concatenate([surface, hidden]), scale=0.08)
-    config = BuildConfig(method="split", anchors=1000, k=1, tau=0.01)
+    config = BuildConfig(method="split", select=SelectSettings(anchors=1000, k=1),
+                         aggregate=AggregateSettings(tau=0.01))
     selection = select_nn_upsampled(gaussians, [view], config)
     assert selection.counts["after_prefilter"] == 20
     assert set(selection.parent_ids.tolist()) == set(range(20))

@@ -99,7 +99,7 @@ def test_descriptor_files_agree_and_build_record_is_complete(demo_run):
     counts = stats["counts"]
     assert counts["input"] >= counts["after_prefilter"] and counts["children"] == 3 * counts["after_prefilter"]
     assert counts["valid"] >= counts["selected"] == summary["map_points"]
-    assert record["config"]["method"] == "split" and record["config"]["beta"] == 1.4
+    assert record["config"]["method"] == "split" and record["config"]["split"]["beta"] == 1.4
 
 
 def test_gaussians_in_another_frame_stop_the_build_with_a_clear_error(demo_run, tmp_path):
@@ -149,7 +149,7 @@ def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, t
     monkeypatch.setattr(build, "register_descriptors", interrupted)
     with pytest.raises(KeyboardInterrupt):
         build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map",
-                        device="cpu", preset="plug", anchors=64)
+                        device="cpu", preset="plug", select={"anchors": 64})
     assert list(tmp_path.iterdir()) == []
 
     existing = demo_run[0] / "map"
@@ -317,7 +317,7 @@ def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no
     from gsff_plugin.errors import InvalidConfigError
 
     with pytest.raises(InvalidConfigError, match="max_size = 8 px is too small.*at least 32"):
-        _build(no_work, scene_copy, scene_copy.parent / "map", max_size=8)
+        _build(no_work, scene_copy, scene_copy.parent / "map", register={"max_size": 8})
     if not torch.cuda.is_available():
         with pytest.raises(InvalidConfigError, match="--device cuda"):
             no_work.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
@@ -339,8 +339,8 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     logger.addHandler(caplog.handler)
     try:
         gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                             tmp_path / "map", device="cpu", preset="plug", anchors=2048, extractor="aliked-t16",
-                             max_size=64)
+                             tmp_path / "map", device="cpu", preset="plug", select={"anchors": 2048},
+                             register={"extractor": "aliked-t16", "max_size": 64})
     finally:
         logger.removeHandler(caplog.handler)
     record = json.loads((tmp_path / "map" / "build.json").read_text())
@@ -383,7 +383,7 @@ def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_pat
     class Stop(Exception):
         pass
 
-    def stop(gaussians, views, config):
+    def stop(gaussians, *settings, **kwargs):
         captured["means"] = gaussians.means
         raise Stop
 

@@ -17,7 +17,8 @@ from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.synthetic import make_scene
 
-CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96, refine_points=False)  # maps = their selections
+CONFIG = BuildConfig.preset("plug", select={"anchors": 300, "k": 8}, register={"max_size": 96},
+                            refine_points={"enabled": False})  # maps = their selections
 
 
 @pytest.fixture(scope="module")
@@ -36,13 +37,15 @@ def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp
     expected = SELECTORS[selector](load_gaussians(gaussians), load_views(colmap, images, max_size=96), CONFIG)
     np.testing.assert_array_equal(gsff_map.xyz, expected.gaussians.means.double().numpy())
     record = json.loads((tmp_path / "map" / "build.json").read_text())
-    assert record["config"]["method"] == selector and record["config"]["anchors"] == 300
+    assert record["config"]["selector"] == selector and record["config"]["method"] == "plug"
+    ran = CONFIG.with_(register={"precision": "float32", "sample_at": "centre"})  # what "auto" resolved to
+    assert BuildConfig.from_dict(record["config"]) == ran
     assert set(record["stats"]["inputs"]["sha256"]) == {"gaussians.ply", *(p.name for p in colmap.iterdir())}
     np.testing.assert_array_equal(read_map(tmp_path / "map").xyz, gsff_map.xyz)
 
 
 @pytest.mark.parametrize("call", [
-    dict(config=CONFIG, tau=0.2),            # a config and an override
+    dict(config=CONFIG, aggregate={"tau": 0.2}),  # a config and an override
     dict(config=CONFIG, preset="split"),     # a config and a preset
     dict(selector="nearest"),                # no such baseline
 ])

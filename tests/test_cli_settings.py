@@ -11,6 +11,7 @@ from gsff_plugin.cli import build_parser
 from gsff_plugin.cli.options import config_arguments
 from gsff_plugin.config import LOCALIZER_PRESETS, PRESETS, BuildConfig, LocalizerConfig
 from gsff_plugin.features import available_extractors
+from gsff_plugin.settings import knobs
 
 
 def subparser(command: str):
@@ -26,18 +27,18 @@ def options(parser) -> dict:
                                                       ("localize", LocalizerConfig, set())])
 def test_every_setting_has_a_flag_with_its_default_in_the_help(command, cls, skip):
     flags = options(subparser(command))
-    for field in dataclasses.fields(cls):
-        if field.name in skip:
+    for name, field in knobs(cls):
+        if name in skip:
             continue
-        action = flags[field.name]
+        action = flags[name]
         default = field.metadata.get("default_text", field.default)
-        assert action.default is None and f"(default {default})" in action.help, field.name
+        assert action.default is None and f"(default {default})" in action.help, name
 
 
 def test_choices_come_from_the_registries():
     build, localize = options(subparser("build")), options(subparser("localize"))
-    assert build["extractor"].option_strings == ["--features"]
-    assert build["extractor"].choices == available_extractors()
+    assert build["register.extractor"].option_strings == ["--extractor"]
+    assert build["register.extractor"].choices == available_extractors()
     assert build["method"].choices == list(PRESETS)
     assert localize["preset"].choices == list(LOCALIZER_PRESETS) and "sparse" in LOCALIZER_PRESETS
     for command in ("cambridge", "7scenes"):
@@ -68,12 +69,35 @@ def test_gsff_build_hands_the_preset_and_the_flags_given_to_build_map(monkeypatc
     assert args.func(args) == 0
     overrides = {k: v for k, v in seen.items() if k not in ("preset", "device", "overwrite", "transforms",
                                                             "workers", "ray_address")}
-    assert seen["preset"] == "plug-fast" and overrides == {"tau": 0.2, "allow_misaligned": True}
+    assert seen["preset"] == "plug-fast" and overrides == {"aggregate.tau": 0.2, "allow_misaligned": True}
     config = BuildConfig.preset(seen["preset"], **overrides)
-    assert (config.method, config.extractor, config.tau, config.allow_misaligned) == ("plug", "aliked-t16", 0.2, True)
+    assert (config.method, config.register.extractor, config.aggregate.tau, config.allow_misaligned) == (
+        "plug", "aliked-t16", 0.2, True)
     args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
                                              "--out", "o", "--no-allow-misaligned"])
     assert args.allow_misaligned is False
+
+
+def test_the_build_flags_are_one_per_knob_and_the_point_refinement_is_named_apart_from_the_localizers():
+    build = {a.dest: a.option_strings for a in subparser("build")._actions if a.dest in dict(knobs(BuildConfig))}
+    assert build == {
+        "method": ["--method"],  # the preset (cli.build), not a generated flag
+        "split.beta": ["--beta"], "aggregate.tau": ["--tau"], "aggregate.backend": ["--backend"],
+        "select.anchors": ["--anchors"], "select.k": ["--k"], "select.seed": ["--seed"],
+        "register.extractor": ["--extractor"], "register.sample_at": ["--sample-at"],
+        "register.precision": ["--precision"], "register.max_size": ["--max-size"],
+        "refine_points.enabled": ["--refine-points", "--no-refine-points"],
+        **{f"refine_points.{knob}": [f"--refine-points-{knob.replace('_', '-')}"]
+           for knob in ("views", "radius", "min_score", "min_views", "max_residual", "move_scale", "memory_mb",
+                        "spill_mb")},
+        "allow_misaligned": ["--allow-misaligned", "--no-allow-misaligned"],
+    }
+    localize = options(subparser("localize"))
+    assert localize["refine_radius"].option_strings == ["--refine-radius"]
+    args = build_parser("build").parse_args(["build", "--colmap", "c", "--images", "i", "--gaussians", "g",
+                                             "--out", "o", "--refine-points-radius", "5", "--extractor", "disk"])
+    assert config_arguments(args, BuildConfig, skip=("method",)) == {"refine_points.radius": 5,
+                                                                      "register.extractor": "disk"}
 
 
 def test_the_top_level_parser_loads_no_torch():

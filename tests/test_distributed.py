@@ -149,21 +149,21 @@ def test_build_on_two_ray_workers_equals_the_single_process_build(local_ray, tin
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", workers=2), tiny_reference)
 
 
-REFINE = {"refine_points": True, "refine_min_views": 2}
+REFINE = {"enabled": True, "min_views": 2}
 """Point refinement on the tiny scene: its weight sets hold 1.3 views on average, so points need 2 (not 3) found
 views to move; 1482 of its 8023 points do."""
 
 
 @pytest.fixture(scope="module")
 def refined_references(tiny_scene_dir, tmp_path_factory):
-    """Single-process refined maps of the tiny scene by ``refine_memory_mb``: 2048 (one window cache, filled during
-    registration) and 40 (3 caches of at most 3343 of its about 9100 valid pairs, 12.5 kB each), with the further
-    caches in 2 more passes over the views (``refine_spill_mb`` 0, as a distributed build does) and, "spilled",
+    """Single-process refined maps of the tiny scene by ``refine_points.memory_mb``: 2048 (one window cache, filled
+    during registration) and 40 (3 caches of at most 3343 of its about 9100 valid pairs, 12.5 kB each), with the
+    further caches in 2 more passes over the views (``spill_mb`` 0, as a distributed build does) and, "spilled",
     written to temporary files by registration's pass."""
     out = tmp_path_factory.mktemp("refined")
-    references = {mb: build(tiny_scene_dir, out / str(mb), refine_memory_mb=mb, refine_spill_mb=0, **REFINE)
+    references = {mb: build(tiny_scene_dir, out / str(mb), refine_points={**REFINE, "memory_mb": mb, "spill_mb": 0})
                   for mb in (2048, 40)}
-    references["spilled"] = build(tiny_scene_dir, out / "spilled", refine_memory_mb=40, **REFINE)
+    references["spilled"] = build(tiny_scene_dir, out / "spilled", refine_points={**REFINE, "memory_mb": 40})
     return references
 
 
@@ -192,7 +192,7 @@ def test_refined_build_on_two_ray_workers_equals_the_single_process_build(local_
     single = refined_references[memory_mb]
     assert single.stats["point_refinement"]["passes_over_views"] == passes
     assert single.stats["point_refinement"]["searched_pairs"] > 9000
-    built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_memory_mb=memory_mb, **REFINE)
+    built = build(tiny_scene_dir, tmp_path / "ray", workers=2, refine_points={**REFINE, "memory_mb": memory_mb})
     assert_same_refined(built, single, tiny_reference)
 
 
@@ -266,7 +266,7 @@ def test_a_killed_task_of_a_refined_build_is_retried(local_ray, tiny_scene_dir, 
         def imap(self, fn, items, shared):
             return super().imap(wrap(fn), items, shared)
 
-    built = build(tiny_scene_dir, tmp_path / "map", executor=Killing(), refine_memory_mb=40, **REFINE)
+    built = build(tiny_scene_dir, tmp_path / "map", executor=Killing(), refine_points={**REFINE, "memory_mb": 40})
     assert marker.exists()
     assert_same_refined(built, refined_references[40], tiny_reference)
 

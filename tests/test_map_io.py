@@ -314,7 +314,7 @@ def _replace_h5(folder: Path, name: str, data) -> None:
 
 def test_another_extractor_is_an_error_naming_both(written):
     _, folder = written
-    with pytest.raises(MapFormatError, match="'aliked-n16'.*'disk'.*--features"):
+    with pytest.raises(MapFormatError, match="'aliked-n16'.*'disk'.*--extractor disk"):
         read_map(folder, expected_extractor="disk")
 
 

@@ -19,16 +19,10 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.build.aggregate import WeightSets
-from gsff_plugin.build.refine_points import (
-    SPILL_MARGIN_MB,
-    RefineSettings,
-    WindowCache,
-    chunk_bounds,
-    make_caches,
-    searched_pairs,
-    triangulate,
-)
+from gsff_plugin.build.refine_points import RefinePointsSettings
 from gsff_plugin.build.select import Selection
+from gsff_plugin.build.triangulation import triangulate
+from gsff_plugin.build.window_cache import SPILL_MARGIN_MB, WindowCache, chunk_bounds, make_caches, searched_pairs
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.features.base import Extractor, sample_dense
 from gsff_plugin.gaussians import Gaussians
@@ -134,10 +128,17 @@ def make_selection(views, surface, extents, view_lists):
 
 
 def build(views, surface, extents, view_lists, **settings):
+    """The map of a selection, its points refined with ``RefinePointsSettings(**settings)``."""
     selection = make_selection(views, surface, extents, view_lists)
-    config = BuildConfig(refine_points=True, **settings)
     return map_from_selection(selection, views, PlaneExtractor(views), load(views), {}, WIDTH, sample_at="centre",
-                              refine=config.refine_settings())
+                              refine=RefinePointsSettings(enabled=True, **settings))
+
+
+def caches_of(selection, views, settings, spill_dir=None):
+    """``make_caches`` of a selection with the point refinement's ``settings``."""
+    return make_caches(selection.weight_sets, selection.gaussians.means, views, DIM, views_per_point=settings.views,
+                       radius=settings.radius, memory_mb=settings.memory_mb, spill_mb=settings.spill_mb,
+                       spill_dir=spill_dir)
 
 
 @pytest.fixture(scope="module")
@@ -191,15 +192,15 @@ def test_points_with_few_views_or_a_small_extent_stay(scene):
 
 def test_a_small_memory_budget_gives_the_same_points_from_disk_or_in_more_passes(scene, tmp_path, monkeypatch):
     """Chunks beyond the memory budget go to temporary files filled by registration's pass (one pass of the
-    extractor), or, past ``refine_spill_mb``, cost a pass each; the refined map is the same every way, and no
+    extractor), or, past ``spill_mb``, cost a pass each; the refined map is the same every way, and no
     temporary file is left behind."""
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     views, surface = scene
     lists = [list(range(6))] * len(surface)
     extents = torch.full((len(surface),), 0.1)
-    one = build(views, surface, extents, lists, refine_radius=10)  # 42 kB a pair: 24 pairs = 4 points a MB
-    chunks = {spill_mb: build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1,
-                              refine_spill_mb=spill_mb) for spill_mb in (16384, 3, 0)}
+    one = build(views, surface, extents, lists, radius=10)  # 42 kB a pair: 24 pairs = 4 points a MB
+    chunks = {spill_mb: build(views, surface, extents, lists, radius=10, memory_mb=1,
+                              spill_mb=spill_mb) for spill_mb in (16384, 3, 0)}
     stats = {key: built.stats["point_refinement"] for key, built in [("one", one), *chunks.items()]}
     assert (stats["one"]["window_chunks"], stats["one"]["passes_over_views"], stats["one"]["spilled_mb"]) == (1, 1, 0)
     chunk_mb = 4 * 6 * WindowCache.pair_bytes(10, DIM) / 2**20  # 4 points of 6 pairs; the 8th chunk has 2 points
@@ -220,11 +221,11 @@ def test_without_a_temporary_folder_the_chunks_cost_passes(scene, tmp_path, monk
     views, surface = scene
     lists = [list(range(6))] * len(surface)
     extents = torch.full((len(surface),), 0.1)
-    built = build(views, surface, extents, lists, refine_radius=10, refine_memory_mb=1)
+    built = build(views, surface, extents, lists, radius=10, memory_mb=1)
     stats = built.stats["point_refinement"]
     assert (stats["window_chunks"], stats["passes_over_views"], stats["spilled_mb"]) == (8, 8, 0)
     assert "no temporary folder for the descriptor windows" in caplog.text
-    np.testing.assert_array_equal(built.xyz, build(views, surface, extents, lists, refine_radius=10).xyz)
+    np.testing.assert_array_equal(built.xyz, build(views, surface, extents, lists, radius=10).xyz)
 
 
 def test_a_spilled_cache_reads_back_its_windows_into_spare_memory_or_new(scene, tmp_path):
@@ -232,12 +233,12 @@ def test_a_spilled_cache_reads_back_its_windows_into_spare_memory_or_new(scene, 
     selection = make_selection(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
     extractor = PlaneExtractor(views)
     dense = [extractor.dense_descriptors(load(views)(view)) for view in views]
-    settings = RefineSettings(radius=4)
-    held = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+    settings = RefinePointsSettings(radius=4)
+    held = caches_of(selection, views, settings)[0]
     held.fill(lambda v: dense[v], "test")
     size = held.windows.numel()
     for spare_size, shared in ((size + 7, True), (size - 1, False), (None, False)):
-        spilled = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+        spilled = caches_of(selection, views, settings)[0]
         spilled.spill = tmp_path / "windows.f16"
         spilled.fill(lambda v: dense[v], "test")
         assert spilled.windows is None and spilled.spill.stat().st_size == 2 * size
@@ -254,12 +255,12 @@ def test_chunks_spill_only_while_the_disk_keeps_its_margin(scene, tmp_path, monk
     """Seven further chunks of 0.97 MB: as many spill, in order, as the free disk less the margin holds."""
     views, surface = scene
     selection = make_selection(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
-    settings = RefineSettings(radius=10, memory_mb=1)
+    settings = RefinePointsSettings(radius=10, memory_mb=1)
     chunk_bytes = 4 * 6 * WindowCache.pair_bytes(10, DIM)
     for free_mb, spilled in ((10**6, 7), (SPILL_MARGIN_MB + 2, 2), (SPILL_MARGIN_MB, 0), (0, 0)):
         usage = types.SimpleNamespace(free=free_mb * 2**20)
         monkeypatch.setattr(shutil, "disk_usage", lambda path, usage=usage: usage)
-        caches = make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM, tmp_path)
+        caches = caches_of(selection, views, settings, tmp_path)
         assert caches[0].spill is None and [c.size_bytes() for c in caches[:7]] == [chunk_bytes] * 7
         assert [c.spill is not None for c in caches[1:]] == [True] * spilled + [False] * (len(caches) - 1 - spilled)
 
@@ -283,8 +284,8 @@ def test_windows_gathered_by_chunks_of_views_and_written_equal_the_collected_one
     extractor = PlaneExtractor(views)
     dense = [extractor.dense_descriptors(load(views)(view)) for view in views]
     r = 4
-    settings = RefineSettings(radius=r)
-    collected, written, worker = (make_caches(selection.weight_sets, selection.gaussians.means, views, settings, DIM)[0]
+    settings = RefinePointsSettings(radius=r)
+    collected, written, worker = (caches_of(selection, views, settings)[0]
                                   for _ in range(3))
     collected.fill(lambda v: dense[v], "test")
     for chunk in ([0, 1], [2, 3, 4], [5]):
@@ -318,8 +319,8 @@ def test_the_memory_budget_counts_the_valid_pairs_only(scene):
     pair_bytes = (2 * r + 1) ** 2 * DIM * 2
     memory_mb = -(-int(inside.sum()) * pair_bytes // 2**20)
     assert memory_mb * 2**20 // pair_bytes < 0.7 * seen.sum()  # the budget holds under 70% of all pairs
-    tight = build(views, surface, extents, lists, refine_radius=r, refine_memory_mb=memory_mb)
-    huge = build(views, surface, extents, lists, refine_radius=r)
+    tight = build(views, surface, extents, lists, radius=r, memory_mb=memory_mb)
+    huge = build(views, surface, extents, lists, radius=r)
     for built in (tight, huge):
         assert built.stats["point_refinement"]["passes_over_views"] == 1
         assert built.stats["point_refinement"]["searched_pairs"] == inside.sum()
@@ -412,28 +413,33 @@ def test_cli_flags_and_settings_reach_the_build(monkeypatch):
     for flag, expected in (["--refine-points"], True), (["--no-refine-points"], False), ([], None):
         seen.clear()
         args = build_parser("build").parse_args(common + flag)
-        assert args.func(args) == 0 and seen.get("refine_points") is expected
-    config = BuildConfig.preset("split", refine_points=True, refine_views=5, refine_move_scale=2.0)
-    assert config.refine_settings().views == 5 and config.refine_settings().move_scale == 2.0
+        assert args.func(args) == 0 and seen.get("refine_points.enabled") is expected
+    seen.clear()
+    args = build_parser("build").parse_args(common + ["--refine-points-views", "5", "--refine-points-radius", "4"])
+    assert args.func(args) == 0 and {k: v for k, v in seen.items() if k.startswith("refine")} == {
+        "refine_points.views": 5, "refine_points.radius": 4}
+    config = BuildConfig.preset("split", refine_points={"enabled": True, "views": 5, "move_scale": 2.0})
+    assert config.refine_points == RefinePointsSettings(enabled=True, views=5, move_scale=2.0)
     assert BuildConfig.from_dict(config.to_dict()) == config
-    for bad in ({"refine_points": "yes"}, {"refine_min_views": 1}, {"refine_move_scale": 0.0},
-                {"refine_radius": 0}):
+    for bad in ({"enabled": "yes"}, {"min_views": 1}, {"move_scale": 0.0}, {"radius": 0}):
         with pytest.raises(InvalidConfigError):
-            BuildConfig(**bad)
+            RefinePointsSettings(**bad)
+        with pytest.raises(InvalidConfigError):
+            BuildConfig.preset("split", refine_points=bad)
 
 
 def test_the_default_refines_with_dense_extractors_only_and_build_json_says_what_ran(tmp_path):
     """refine_points None (the default): on for an extractor with dense descriptors, off for one without;
     explicit values win; the map's config records what ran, not None."""
-    assert BuildConfig().refine_points is None
-    assert BuildConfig().refines_points(True) and not BuildConfig().refines_points(False)
-    assert not BuildConfig(refine_points=False).refines_points(True)
-    assert BuildConfig(refine_points=True).refines_points(False)  # map_from_selection then refuses the extractor
+    assert BuildConfig().refine_points.enabled is None
+    assert RefinePointsSettings().runs(True) and not RefinePointsSettings().runs(False)
+    assert not RefinePointsSettings(enabled=False).runs(True)
+    assert RefinePointsSettings(enabled=True).runs(False)  # map_from_selection then refuses the extractor
     scene = write_scene(make_scene("tiny", seed=0, num_train=4, num_query=1), tmp_path / "scene")
     for extractor, expected in (("disk", True), ("aliked-t16", False)):
         out = tmp_path / extractor
         build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out, device="cpu", preset="plug",
-                  anchors=512, extractor=extractor, max_size=160)
+                  select={"anchors": 512}, register={"extractor": extractor, "max_size": 160})
         recorded = read_map(out).config
-        assert recorded["refine_points"] is expected, recorded
+        assert recorded["refine_points"]["enabled"] is expected, recorded
         assert ("point_refinement" in read_map(out).stats) is expected

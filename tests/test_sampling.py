@@ -5,7 +5,7 @@ import torch
 
 import gsff_plugin.build.select as sampling
 from gsff_plugin.build.aggregate import aggregate_hits, parent_scores
-from gsff_plugin.build.select import first_free_best, knn_indices, sample_salient, select_map_gaussians
+from gsff_plugin.build.select import SelectSettings, first_free_best, knn_indices, sample_salient, select_map_gaussians
 from gsff_plugin.build.split import split_gaussians
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.errors import FrameMismatchError, InvalidConfigError
@@ -123,6 +123,11 @@ def scene(num=400, seed=7):
     )
 
 
+def select(gaussians, views, config):
+    """``select_map_gaussians`` with the stage settings of ``config``."""
+    return select_map_gaussians(gaussians, views, config.method, config.split, config.aggregate, config.select)
+
+
 @pytest.fixture
 def stand_in_aggregation(monkeypatch):
     monkeypatch.setattr(sampling, "aggregate_weights", fake_aggregate)
@@ -130,8 +135,8 @@ def stand_in_aggregation(monkeypatch):
 
 def test_plug_pipeline(stand_in_aggregation):
     gaussians, views = scene(), list(range(5))
-    config = BuildConfig.preset("plug", anchors=60, k=8, seed=3)
-    selection = select_map_gaussians(gaussians, views, config)
+    config = BuildConfig.preset("plug", select={"anchors": 60, "k": 8, "seed": 3})
+    selection = select(gaussians, views, config)
     reference = fake_aggregate(gaussians, views, 0.1, "auto")
     survivors = (reference.counts > 0).nonzero().squeeze(1)
     expected = survivors[sample_salient(gaussians.means[survivors], reference.psi[survivors], 60, 8, 3)]
@@ -148,8 +153,8 @@ def test_plug_pipeline(stand_in_aggregation):
 
 def test_split_pipeline(stand_in_aggregation):
     gaussians, views = scene(), list(range(5))
-    config = BuildConfig.preset("split", anchors=60, k=8, seed=3, beta=1.2)
-    selection = select_map_gaussians(gaussians, views, config)
+    config = BuildConfig.preset("split", select=SelectSettings(anchors=60, k=8, seed=3), **{"split.beta": 1.2})
+    selection = select(gaussians, views, config)
     prefilter = fake_aggregate(gaussians, views, 0.1, "auto")
     survivors = (prefilter.counts > 0).nonzero().squeeze(1)
     children, _ = split_gaussians(gaussians[survivors], 1.2)
@@ -171,7 +176,7 @@ def test_nothing_visible_is_a_clear_error(stand_in_aggregation):
     gaussians = scene()
     gaussians.means[:, 0] -= 100  # behind every view of the stand-in
     with pytest.raises(FrameMismatchError, match="coordinate frame"):
-        select_map_gaussians(gaussians, [0, 1], BuildConfig.preset("plug"))
+        select(gaussians, [0, 1], BuildConfig.preset("plug"))
 
 
 # ---- configuration ----
@@ -179,18 +184,23 @@ def test_nothing_visible_is_a_clear_error(stand_in_aggregation):
 
 def test_presets_and_round_trip():
     split, plug = BuildConfig.preset("split"), BuildConfig.preset("plug")
-    assert (plug.method, plug.anchors, plug.tau, plug.k) == ("plug", 16384, 0.1, 32)
-    assert (split.method, split.anchors, split.beta) == ("split", 32768, 1.4)
-    fast = BuildConfig.preset("split-fast", seed=5)
-    assert fast.method == "split" and fast.seed == 5 and fast.max_size < split.max_size
+    assert (plug.method, plug.select.anchors, plug.aggregate.tau, plug.select.k) == ("plug", 16384, 0.1, 32)
+    assert (split.method, split.select.anchors, split.split.beta) == ("split", 32768, 1.4)
+    fast = BuildConfig.preset("split-fast", select={"seed": 5})
+    assert fast.method == "split" and fast.select.seed == 5 and fast.register.max_size < split.register.max_size
+    assert fast.select.anchors == split.select.anchors  # a stage's dict replaces only its knobs given
     assert BuildConfig.from_dict(fast.to_dict()) == fast
-    assert "anchors: 32768" in str(split)
-    with pytest.raises(InvalidConfigError, match="unknown build setting"):
+    assert "select.anchors: 32768" in str(split)
+    with pytest.raises(InvalidConfigError, match="no setting 'select.anchor'"):
+        BuildConfig.from_dict({**plug.to_dict(), "select": {"anchor": 3}})
+    with pytest.raises(InvalidConfigError, match="no setting 'anchor'"):
         BuildConfig.from_dict({**plug.to_dict(), "anchor": 3})
 
 
 @pytest.mark.parametrize(
-    "overrides", [{"beta": 1.8}, {"tau": 0.0}, {"anchors": 0}, {"k": 2.5}, {"method": "dense"}, {"seed": "x"}]
+    "overrides", [{"split.beta": 1.8}, {"aggregate.tau": 0.0}, {"select.anchors": 0}, {"select.k": 2.5},
+                  {"method": "dense"}, {"select.seed": "x"}, {"aggregate.backend": "opengl"},
+                  {"register.sample_at": "corner"}, {"register.precision": "float16"}, {"register.extractor": ""}]
 )
 def test_invalid_settings(overrides):
     with pytest.raises(InvalidConfigError):
@@ -208,7 +218,7 @@ def test_pipeline_on_synthetic_room_prefers_surface_gaussians(method, anchors):
 
     scene = make_scene("tiny", render=False)
     gaussians, views = scene.gaussians, scene.train_views
-    selection = select_map_gaussians(gaussians, views, BuildConfig.preset(method, anchors=anchors))
+    selection = select(gaussians, views, BuildConfig.preset(method, select={"anchors": anchors}))
     counts = selection.counts
     assert counts["input"] == len(gaussians) and counts["after_prefilter"] < counts["input"]
     assert counts["children"] == (3 * counts["after_prefilter"] if method == "split" else 0)

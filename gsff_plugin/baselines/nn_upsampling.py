@@ -65,22 +65,24 @@ def select_nn_upsampled(gaussians: Gaussians, views: Sequence[View], config: Bui
         now = time.perf_counter()
         timings[stage], clock = now - clock, now
 
-    prefilter = aggregate_weights(gaussians, views, tau=config.tau, backend=config.backend)
+    aggregation = config.aggregate
+    prefilter = aggregate_weights(gaussians, views, tau=aggregation.tau, backend=aggregation.backend)
     survivor_ids = (prefilter.counts > 0).nonzero().squeeze(1)
     del prefilter
     if len(survivor_ids) <= NEIGHBOURS:
         raise FrameMismatchError(
-            f"{len(survivor_ids)} Gaussians reach a composition weight >= tau = {config.tau} in the "
+            f"{len(survivor_ids)} Gaussians reach a composition weight >= tau = {aggregation.tau} in the "
             f"{len(views)} views, too few to upsample: check the frame of the Gaussians and the COLMAP model"
         )
     survivors = gaussians[survivor_ids]
     lap("pre_filter")
     upsampled, _ = nn_upsample(survivors)
     lap("upsampling")
-    sets = aggregate_weights(upsampled, views, tau=config.tau, backend=config.backend)
+    sets = aggregate_weights(upsampled, views, tau=aggregation.tau, backend=aggregation.backend)
     lap("aggregation")
     scores = sets.psi.reshape(len(survivors), group).mean(dim=1)
-    chosen = sample_salient(survivors.means, scores, config.anchors, config.k, config.seed)
+    sampling = config.select
+    chosen = sample_salient(survivors.means, scores, sampling.anchors, sampling.k, sampling.seed)
     rows = (group * chosen[:, None] + torch.arange(group, device=chosen.device)).reshape(-1)
     rows = rows[sets.counts[rows] > 0]
     parent_ids = survivor_ids[rows // group]

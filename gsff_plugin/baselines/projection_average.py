@@ -6,8 +6,8 @@ depth test: what geometric projection alone gives, the failure the ablation meas
 uniform mean of the L2-normalised features at the pixels its centre falls in (the pixel centre, as the
 method samples its argmax pixels), re-normalised: registration with equal weights, whose softmax is uniform.
 
-Sampling keeps PlugGS-Loc's budget (``config.anchors`` random anchors, kNN groups of ``config.k``) with a
-score that uses no weights: the number of views that see the Gaussian.
+Sampling keeps PlugGS-Loc's budget (``config.select.anchors`` random anchors, kNN groups of ``config.select.k``)
+with a score that uses no weights: the number of views that see the Gaussian.
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def view_counts(means: torch.Tensor, views: Sequence[View]) -> torch.Tensor:
 
 def select_projection_average(gaussians: Gaussians, views: Sequence[View], config: BuildConfig) -> Selection:
     """Sample among the Gaussians seen by at least one view, scored by their view counts, and give the
-    chosen ones uniform weight sets over the views that see them (``config.tau`` and ``beta`` unused)."""
+    chosen ones uniform weight sets over the views that see them (``config.aggregate`` and ``config.split`` unused)."""
     clock = time.perf_counter()
     means = gaussians.means
     counts = view_counts(means, views)
@@ -61,7 +61,8 @@ def select_projection_average(gaussians: Gaussians, views: Sequence[View], confi
             "COLMAP model share one coordinate frame"
         )
     visibility_seconds = time.perf_counter() - clock
-    chosen = sample_salient(means[seen_ids], counts[seen_ids].float(), config.anchors, config.k, config.seed)
+    sampling = config.select
+    chosen = sample_salient(means[seen_ids], counts[seen_ids].float(), sampling.anchors, sampling.k, sampling.seed)
     rows = seen_ids[chosen]
     sampling_seconds = time.perf_counter() - clock - visibility_seconds
     subset = means[rows]

@@ -14,7 +14,7 @@ view's hits as it is placed: peak about 24 bytes per (Gaussian, view) hit plus a
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -22,9 +22,24 @@ from .. import raster
 from ..gaussians import Gaussians
 from ..progress import progress
 from ..raster import ViewHits
+from ..raster.weights import BACKENDS
+from ..settings import check_choice, check_number
 from ..views import View
 
 INT32_MAX = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class AggregateSettings:
+    """The weight aggregation's settings (``aggregate_weights``; every aggregation of a build uses them)."""
+
+    tau: float = field(default=0.1, metadata={"help": "composition-weight threshold in (0, 1]"})
+    backend: str = field(default="auto", metadata={
+        "help": "rasterizer backend (auto picks by device)", "choices": BACKENDS})
+
+    def __post_init__(self) -> None:
+        check_number(self, "tau", 0.0, 1.0, "in (0, 1] (the paper uses 0.1)", above_low=True)
+        check_choice(self, "backend", BACKENDS)
 
 
 @dataclass

@@ -15,16 +15,18 @@ refinement (``config.LocalizerConfig.refine_iterations``) relies on that.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 
-from .aggregate import WeightSets
-from ..errors import InputFileError
-from ..features.base import sample_dense
+from ..errors import InputFileError, InvalidConfigError
+from ..features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
+from ..features.base import MIN_IMAGE_SIZE, sample_dense
 from ..progress import progress
+from ..settings import check_choice, check_integers
 from ..views import View, project_to_view
+from .aggregate import WeightSets
 
 DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
@@ -35,6 +37,42 @@ DenseFn = Callable[[torch.Tensor], torch.Tensor]
 DenseHook = Callable[[int, torch.Tensor], None]
 """(view index, that view's dense map (D, H, W)): called once per view registration loads."""
 SAMPLE_AT = ("argmax", "centre")
+MIN_MAX_SIZE = 2 * MIN_IMAGE_SIZE
+"""Smallest working resolution (longest edge, px) a build accepts: the extractors describe images of at least
+MIN_IMAGE_SIZE px a side, which this keeps up to a 2:1 aspect; ``pipelines.build.check_inputs`` checks each
+view's short side."""
+
+
+@dataclass(frozen=True)
+class RegisterSettings:
+    """The feature registration's settings: which extractor describes the views, in what arithmetic, at what
+    working resolution, and where each view's feature is sampled ("centre": the projection of the Gaussian's
+    centre, the map point; "argmax": the paper's pixel j*; module docstring)."""
+
+    extractor: str = field(default=DEFAULT_EXTRACTOR, metadata={
+        "help": "feature extractor (gsff_plugin.features)", "choices": available_extractors})
+    sample_at: str = field(default="auto", metadata={
+        "help": "where each view's feature is sampled: the projected Gaussian centre, the paper's argmax pixel, "
+                "or auto (centre with extractors that have dense descriptors, such as DISK, else argmax)",
+        "choices": ("auto", *SAMPLE_AT)})
+    precision: str = field(default="auto", metadata={
+        "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 where the extractor offers it on a "
+                "CPU with AMX, DISK; else float32)",
+        "choices": PRECISIONS})
+    max_size: int = field(default=640, metadata={"help": "longest image edge of the working resolution, px"})
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.extractor, str) or not self.extractor:
+            raise InvalidConfigError(f"extractor = {self.extractor!r} must be a non-empty name")
+        check_choice(self, "sample_at", ("auto", *SAMPLE_AT))
+        check_choice(self, "precision", PRECISIONS)
+        check_integers(self, {"max_size": 1})
+        if self.max_size < MIN_MAX_SIZE:
+            raise InvalidConfigError(
+                f"max_size = {self.max_size} px is too small to rasterize and describe the views; use at least "
+                f"{MIN_MAX_SIZE} (the default is 640)"
+            )
+
 
 
 def softmax_weights(weight_sets: WeightSets) -> torch.Tensor:

@@ -10,17 +10,17 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
 from .. import logger
-from .aggregate import WeightSets, aggregate_weights, parent_scores
-from ..config import BuildConfig
 from ..errors import FrameMismatchError
 from ..gaussians import Gaussians
-from .split import split_gaussians
+from ..settings import check_integers
 from ..views import View
+from .aggregate import AggregateSettings, WeightSets, aggregate_weights, parent_scores
+from .split import SplitSettings, split_gaussians
 
 AggregateFn = Callable[..., WeightSets]
 """(gaussians, views, tau=..., backend=...) -> the weight sets of the Gaussians over the views."""
@@ -30,6 +30,21 @@ KNN_BLOCK = 256
 """Points per block of the kNN's pruning (consecutive in Z-order)."""
 KNN_ANCHOR_CHUNK = 32
 """Anchors searched together; they share one candidate box, so they are taken consecutive in Morton order."""
+METHODS = ("split", "plug")
+"""SplitGS-Loc (split the Gaussians, sample on the parents) and PlugGS-Loc (sample the Gaussians as they are)."""
+
+
+@dataclass(frozen=True)
+class SelectSettings:
+    """The anchor sampling's settings (``sample_salient``)."""
+
+    anchors: int = field(default=32768, metadata={
+        "help": "random anchors of the sampling, drawn among the parents for split"})
+    k: int = field(default=32, metadata={"help": "Gaussians per anchor group"})
+    seed: int = field(default=0, metadata={"help": "seed of the anchor draw"})
+
+    def __post_init__(self) -> None:
+        check_integers(self, {"anchors": 1, "k": 1, "seed": None})
 
 
 def knn_indices(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
@@ -167,42 +182,49 @@ class Selection:
 
 
 def select_map_gaussians(
-    gaussians: Gaussians, views: Sequence[View], config: BuildConfig, aggregate: AggregateFn | None = None
+    gaussians: Gaussians,
+    views: Sequence[View],
+    method: str,
+    split: SplitSettings,
+    aggregation: AggregateSettings,
+    sampling: SelectSettings,
+    aggregate: AggregateFn | None = None,
 ) -> Selection:
     """Pre-filter, (split and re-aggregate,) score and sample the Gaussians of a map (paper, impl. details).
 
     1. pre-filter: aggregate over all views, drop the Gaussians whose W_n is empty;
-    2. ``split``: split the survivors, aggregate on the children, score parents by psi-bar, sample
-       ``config.anchors`` anchors on parent centres, keep every child of a chosen parent with non-empty W_n;
-       ``plug``: aggregate again on the survivors (their clean weight sets), sample on psi.
+    2. ``method`` "split": split the survivors (``split.beta``), aggregate on the children, score parents by
+       psi-bar, sample ``sampling.anchors`` anchors on parent centres, keep every child of a chosen parent with
+       non-empty W_n; "plug": aggregate again on the survivors (their clean weight sets), sample on psi.
 
-    ``aggregate``: how the weight sets are aggregated (default ``aggregation.aggregate_weights`` in this process;
-    or a map-reduce over chunks of views, ``mapreduce.Aggregator``, with the same result).
+    Every aggregation uses ``aggregation`` (tau, backend). ``aggregate``: how the weight sets are aggregated
+    (default ``aggregate.aggregate_weights`` in this process; or a map-reduce over chunks of views,
+    ``mapreduce.Aggregator``, with the same result).
     """
     aggregate = aggregate or aggregate_weights
     device = gaussians.device
     timings = {"split": 0.0, "pre_filter": 0.0, "aggregation": 0.0, "sampling": 0.0}
     clock = _Clock(device)
 
-    prefilter_sets = aggregate(gaussians, views, tau=config.tau, backend=config.backend)
+    prefilter_sets = aggregate(gaussians, views, tau=aggregation.tau, backend=aggregation.backend)
     survivor_ids = (prefilter_sets.counts > 0).nonzero().squeeze(1)
     del prefilter_sets
     survivors = gaussians[survivor_ids]
     timings["pre_filter"] = clock.lap()
     if len(survivors) == 0:
         raise FrameMismatchError(
-            f"no Gaussian reaches a composition weight >= tau = {config.tau} in any of the {len(views)} views: "
+            f"no Gaussian reaches a composition weight >= tau = {aggregation.tau} in any of the {len(views)} views: "
             "check that the Gaussians and the COLMAP model share one coordinate frame (and scale), or lower tau"
         )
     logger.info("pre-filter kept %d of %d Gaussians", len(survivors), len(gaussians))
 
-    if config.method == "split":
-        children, _ = split_gaussians(survivors, config.beta)
+    if method == "split":
+        children, _ = split_gaussians(survivors, split.beta)
         timings["split"] = clock.lap()
-        sets = aggregate(children, views, tau=config.tau, backend=config.backend)
+        sets = aggregate(children, views, tau=aggregation.tau, backend=aggregation.backend)
         timings["aggregation"] = clock.lap()
         scores = parent_scores(sets.psi, len(survivors))
-        chosen = sample_salient(survivors.means, scores, config.anchors, config.k, config.seed)
+        chosen = sample_salient(survivors.means, scores, sampling.anchors, sampling.k, sampling.seed)
         rows = (3 * chosen[:, None] + torch.arange(3, device=device)).reshape(-1)
         rows = rows[sets.counts[rows] > 0]
         parent_ids = survivor_ids[rows // 3]
@@ -215,11 +237,11 @@ def select_map_gaussians(
             timings=timings,
         )
     else:
-        sets = aggregate(survivors, views, tau=config.tau, backend=config.backend)
+        sets = aggregate(survivors, views, tau=aggregation.tau, backend=aggregation.backend)
         timings["aggregation"] = clock.lap()
         valid = sets.counts > 0
         scores = torch.where(valid, sets.psi, 0.0)
-        chosen = sample_salient(survivors.means, scores, config.anchors, config.k, config.seed)
+        chosen = sample_salient(survivors.means, scores, sampling.anchors, sampling.k, sampling.seed)
         chosen = chosen[valid[chosen]]
         selected = Selection(
             gaussians=survivors[chosen],
@@ -236,7 +258,7 @@ def select_map_gaussians(
         **selected.counts,
         "selected": len(selected.gaussians),
     }
-    logger.info("selected %d map Gaussians (%s)", len(selected.gaussians), config.method)
+    logger.info("selected %d map Gaussians (%s)", len(selected.gaussians), method)
     return selected
 
 

@@ -10,6 +10,7 @@ parent's along e (and its full covariance), for any beta in (0, sqrt 3).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import torch
 
@@ -30,6 +31,17 @@ def check_beta(beta: float) -> float:
             "(1 - beta^2/3) s^2 must be positive; use a value such as the paper's 1.4"
         )
     return beta
+
+
+@dataclass(frozen=True)
+class SplitSettings:
+    """The split stage's settings (SplitGS-Loc only)."""
+
+    beta: float = field(default=1.4, metadata={
+        "help": "side offset of the split children in major-axis scales, in (0, sqrt 3)"})
+
+    def __post_init__(self) -> None:
+        check_beta(self.beta)
 
 
 def split_gaussians(gaussians: Gaussians, beta: float = 1.4) -> tuple[Gaussians, torch.Tensor]:

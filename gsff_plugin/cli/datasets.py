@@ -26,7 +26,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
                         help="scene folder names to run (default: every scene of the dataset found under --dataset)")
     parser.add_argument("--set", dest="overrides", type=_override, nargs="+", default=[], metavar="KEY=VALUE",
-                        help="build settings, e.g. anchors=4096 tau=0.1 extractor=aliked-n16")
+                        help="build settings by their dotted names, e.g. select.anchors=4096 aggregate.tau=0.1 "
+                             "register.extractor=aliked-n16")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
     parser.add_argument("--overwrite", action="store_true", help="rebuild maps that exist (default: reuse them)")
     distributed_options(parser)  # here: one Ray task per scene

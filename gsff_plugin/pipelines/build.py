@@ -1,10 +1,13 @@
 """The map builder: COLMAP model + images + trained 3DGS -> a GSFF map folder (SplitGS-Loc / PlugGS-Loc).
 
 Stages (timed into ``build.json``, the paper's Table A1): input checks, pre-filter, split, aggregation,
-sampling (``sampling.select_map_gaussians``), registration (``registration.register_descriptors``), point
-refinement (``point_refinement``; by default with extractors that have dense descriptors,
-``BuildConfig.refines_points``), export (``adapters.map_io.write_map``, atomic: an interrupted build leaves no
+sampling (``build.select.select_map_gaussians``), registration (``build.register.register_descriptors``), point
+refinement (``build.refine_points``; by default with extractors that have dense descriptors,
+``RefinePointsSettings.runs``), export (``adapters.map_io.write_map``, atomic: an interrupted build leaves no
 map folder behind).
+
+``build_map`` takes a preset name and overrides or a whole ``BuildConfig``; ``main(conf, ...)`` takes one of
+the named nested dicts of ``confs`` (hloc's style) and returns the map folder.
 """
 
 from __future__ import annotations
@@ -27,10 +30,11 @@ from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, write_map
 from ..adapters.outputs import check_output
 from ..baselines import SELECTORS
-from ..build.refine_points import RefineSettings, make_caches, refine_points, registration_hook
+from ..build.refine_points import RefinePointsSettings, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
-from ..config import BuildConfig
+from ..build.window_cache import make_caches, registration_hook
+from ..config import PRESETS, BuildConfig
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, InvalidConfigError
 from ..executors import Executor
@@ -41,10 +45,12 @@ from ..gsff_map import GSFFMap, Observations
 from ..views import View
 from .mapreduce import Aggregator, WindowFiller, make_executor, register_descriptors_on
 
+confs: dict[str, dict] = {name: preset.to_dict() for name, preset in PRESETS.items()}
+"""The presets as plain nested dicts (``{"method": "split", "split": {"beta": 1.4}, "select": {...}, ...}``), by
+name: what ``main`` takes, as hloc's ``confs``; copy one and change a knob for another build."""
 SMALL_MAP_SHARE = 0.05
-"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why. Measured
-on the demo scene: 57,290 points for 32,768 anchors (split, 640 px) and 2,048 for 2,048 (plug, 64 px); with every
-Gaussian 30 times larger, 37 for 2,048 (38 of 108,579 reach tau)."""
+"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why (the demo
+scene's counts are in docs/RESULTS.md)."""
 
 
 def map_from_selection(
@@ -57,16 +63,17 @@ def map_from_selection(
     sample_at: str = "auto",
     executor: Executor | None = None,
     worker_device: str = "auto",
-    refine: RefineSettings | None = None,
+    refine: RefinePointsSettings | None = None,
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
-    ``config`` is the JSON-able configuration stored with the map, with ``sample_at`` as used; ``sample_at``:
-    where registration samples the features (``registration``; "auto": "centre" if the extractor has dense
-    descriptors, else "argmax"); ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
+    ``config`` is the JSON-able configuration stored with the map (``BuildConfig.to_dict``'s shape), with
+    ``register.sample_at`` as used; ``sample_at``: where registration samples the features
+    (``build.register``; "auto": "centre" if the extractor has dense descriptors, else "argmax");
+    ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
     ``executor``: run the registration on it (``mapreduce``: its workers make the extractor by name on
     ``worker_device`` and read the images from the views' paths), else in this process.
-    ``refine``: run the point refinement (``point_refinement``) with these settings after registration, from the
+    ``refine``: run the point refinement (``build.refine_points``) with these settings after registration, from the
     dense maps registration computes (with ``executor``: in its tasks, and the further passes too); its seconds
     go to ``timings['point_refinement']`` (the choice of the valid pairs and the window gathering during
     registration included, the gathering taken out of ``registration``; with ``executor`` that gathering stays in
@@ -77,14 +84,16 @@ def map_from_selection(
         sample_at = "centre" if getattr(extractor, "has_dense_descriptors", False) else "argmax"
     if refine is not None and not getattr(extractor, "has_dense_descriptors", False):
         raise InvalidConfigError(
-            f"refine_points needs an extractor with dense descriptors; {extractor.name} has none: "
-            "use --features disk or --no-refine-points"
+            f"the point refinement needs an extractor with dense descriptors; {extractor.name} has none: "
+            "use --extractor disk or --no-refine-points"
         )
     sets = selection.weight_sets
     means = selection.gaussians.means
     with window_scratch(refine is not None and executor is None) as spill_dir:
         clock = time.perf_counter()
-        caches = make_caches(sets, means, views, refine, extractor.dim, spill_dir) if refine is not None else []
+        caches = [] if refine is None else make_caches(
+            sets, means, views, extractor.dim, views_per_point=refine.views, radius=refine.radius,
+            memory_mb=refine.memory_mb, spill_mb=refine.spill_mb, spill_dir=spill_dir)
         making = time.perf_counter() - clock
         clock = time.perf_counter()
         if executor is None:
@@ -135,7 +144,8 @@ def map_from_selection(
         rgb=(selection.gaussians.rgb * 255).round().to(torch.uint8),
         views=list(views),
         observations=observations,
-        config={**config, "sample_at": sample_at, "package_version": __version__},
+        config={**config, "register": {**config.get("register", {}), "sample_at": sample_at},
+                "package_version": __version__},
         stats={
             "counts": selection.counts,
             "num_views": len(views),
@@ -158,7 +168,7 @@ def window_scratch(wanted: bool) -> Iterator[Path | None]:
         scratch = tempfile.TemporaryDirectory(prefix="gsff-windows-")
     except OSError as error:
         logger.warning("point refinement: no temporary folder for the descriptor windows (%s); window chunks "
-                       "beyond refine_memory_mb will cost more passes over the views (set TMPDIR)", error)
+                       "beyond refine_points.memory_mb will cost more passes over the views (set TMPDIR)", error)
         yield None
         return
     with scratch as folder:
@@ -184,12 +194,12 @@ def build_map(
     """Build a map and write it to ``out_dir``; returns the in-memory map.
 
     The settings come one way: a whole ``config``, or the preset named ``preset`` (``config.PRESETS``; "split"
-    by default) with ``config_overrides`` such as ``tau``, ``beta``, ``anchors``, ``seed``, ``extractor``,
-    ``max_size``, ``allow_misaligned`` (None values are ignored); giving ``config`` and a preset or overrides is
-    an error.
+    by default) with ``config_overrides`` as ``BuildConfig.with_`` takes them (``select={"anchors": 4096}``,
+    ``**{"aggregate.tau": 0.2}``, ``allow_misaligned=True``; None values are ignored); giving ``config`` and a
+    preset or overrides is an error.
     ``config.method`` (split | plug) is SplitGS-Loc or PlugGS-Loc. ``selector``: None (that method's sampling)
     or a baseline of ``baselines.SELECTORS`` (proj-avg, nn-upsampling), which chooses the map Gaussians instead;
-    the map's config records it as its method. ``device`` is auto | cpu | cuda; ``transforms``: nerfstudio's
+    the map's config records it as ``selector``. ``device`` is auto | cpu | cuda; ``transforms``: nerfstudio's
     dataparser_transforms.json for a splatfacto PLY.
     Every input and the output are checked before any heavy work (``check_inputs``); ``overwrite`` replaces
     only a previous map folder (one holding ``build.json``), never an input or anything else.
@@ -205,28 +215,30 @@ def build_map(
     config = config or BuildConfig.preset(preset or "split", **overrides)
     if selector is not None and selector not in SELECTORS:
         raise InvalidConfigError(f"selector = {selector!r} is unknown; use one of {', '.join(SELECTORS)} or None")
-    select = SELECTORS[selector] if selector else select_map_gaussians
     worker_device, device = device, resolve_device(device)
     label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
     logger.info("building a %s map with %s", label, config)
     views, gaussians, alignment = check_inputs(
         colmap_dir, images_dir, gaussians_path, out_dir, config, device, overwrite, transforms
     )
-    extractor = get_extractor(config.extractor, device, config.precision)
+    extractor = get_extractor(config.register.extractor, device, config.register.precision)
     executor = executor or make_executor(workers, ray_address)
     input_seconds = time.perf_counter() - start
 
-    if selector is None and executor is not None:
-        selection = select(gaussians, views, config, aggregate=Aggregator(executor, worker_device))
+    if selector is not None:
+        selection = SELECTORS[selector](gaussians, views, config)
     else:
-        selection = select(gaussians, views, config)
-    refine = config.refine_settings() if config.refines_points(extractor.has_dense_descriptors) else None
-    recorded = {**config.to_dict(), "refine_points": refine is not None, "precision": extractor.precision,
-                "device": device,
-                **({"method": selector} if selector else {})}
+        selection = select_map_gaussians(
+            gaussians, views, config.method, config.split, config.aggregate, config.select,
+            aggregate=Aggregator(executor, worker_device) if executor is not None else None,
+        )
+    refine = config.refine_points if config.refine_points.runs(extractor.has_dense_descriptors) else None
+    ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision})
+    recorded = {**ran.to_dict(), "selector": selector, "device": device}
     gsff_map = map_from_selection(
-        selection, views, extractor, lambda view: load_image(view).to(device), recorded, config.max_size,
-        sample_at=config.sample_at, executor=executor, worker_device=worker_device, refine=refine,
+        selection, views, extractor, lambda view: load_image(view).to(device), recorded,
+        config.register.max_size, sample_at=config.register.sample_at, executor=executor,
+        worker_device=worker_device, refine=refine,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start
@@ -252,6 +264,16 @@ def build_map(
     return gsff_map
 
 
+def main(conf: dict, colmap_dir: str | Path, images_dir: str | Path, gaussians: str | Path, out_dir: str | Path,
+         **options) -> Path:
+    """Build the map of ``conf`` (one of ``confs``, or a nested dict of the same shape: missing knobs take the
+    defaults, ``BuildConfig.from_dict``) from the COLMAP model, its images and the 3DGS file ``gaussians``, and
+    write it to ``out_dir``; returns the map folder. ``options`` go to ``build_map`` (``device``, ``overwrite``,
+    ``selector``, ``transforms``, ``workers``, ...)."""
+    build_map(colmap_dir, images_dir, gaussians, out_dir, config=BuildConfig.from_dict(conf), **options)
+    return Path(out_dir)
+
+
 def check_inputs(
     colmap_dir: str | Path,
     images_dir: str | Path,
@@ -274,12 +296,13 @@ def check_inputs(
     ]
     check_output(out_dir, overwrite, marker=BUILD_FILE, inputs=inputs, kind="map folder")
     reconstruction = read_reconstruction(colmap_dir)
-    views = load_views(colmap_dir, images_dir, max_size=config.max_size)
+    views = load_views(colmap_dir, images_dir, max_size=config.register.max_size)
     small = min(views, key=lambda v: min(v.width, v.height), default=None)
     if small is not None and min(small.width, small.height) < MIN_IMAGE_SIZE:
-        needed = math.ceil(config.max_size * MIN_IMAGE_SIZE / min(small.width, small.height))
+        max_size = config.register.max_size
+        needed = math.ceil(max_size * MIN_IMAGE_SIZE / min(small.width, small.height))
         raise InvalidConfigError(
-            f"max_size = {config.max_size}: view {small.name} is {small.width}x{small.height} px at that size, "
+            f"max_size = {max_size}: view {small.name} is {small.width}x{small.height} px at that size, "
             f"below the {MIN_IMAGE_SIZE} px a side the extractors describe; use --max-size {needed} or more"
         )
     check_images(views)
@@ -298,15 +321,16 @@ def check_inputs(
 
 def small_map_note(counts: dict[str, int], config: BuildConfig) -> str | None:
     """Why a map is far smaller than asked (``SMALL_MAP_SHARE``), from the selection's counts; else None."""
-    expected = min(config.anchors, counts["input"])
+    expected = min(config.select.anchors, counts["input"])
     if counts["selected"] >= SMALL_MAP_SHARE * expected:
         return None
     children = f", {counts['valid']} of their {counts['children']} split children" if counts["children"] else ""
     return (
-        f"the map has only {counts['selected']} points for {config.anchors} anchors: {counts['after_prefilter']} "
-        f"of the {counts['input']} Gaussians reach a composition weight >= tau = {config.tau} in some view"
-        f"{children}, {counts['valid']} with a non-empty weight set; Gaussians far larger than the scene or "
-        "a few occluding the views leave little to sample (check the 3DGS's scales, or lower tau)"
+        f"the map has only {counts['selected']} points for {config.select.anchors} anchors: "
+        f"{counts['after_prefilter']} of the {counts['input']} Gaussians reach a composition weight >= tau = "
+        f"{config.aggregate.tau} in some view{children}, {counts['valid']} with a non-empty weight set; Gaussians "
+        "far larger than the scene or a few occluding the views leave little to sample (check the 3DGS's scales, "
+        "or lower tau)"
     )
 
 

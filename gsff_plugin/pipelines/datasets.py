@@ -357,10 +357,11 @@ def _evaluate(settings: dict, scene: PreparedScene) -> tuple[dict, metrics.PoseE
 
 
 def parse_override(text: str) -> tuple[str, object]:
-    """``"anchors=4096"`` -> ("anchors", 4096): the value as JSON (numbers, true/false) or else as a string."""
+    """``"select.anchors=4096"`` -> ("select.anchors", 4096): a build knob by its dotted name
+    (``config.BuildConfig``), the value as JSON (numbers, true/false) or else as a string."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
-        raise ValueError(f"{text!r}: write a build setting as KEY=VALUE, e.g. anchors=4096")
+        raise ValueError(f"{text!r}: write a build setting as KEY=VALUE, e.g. select.anchors=4096")
     try:
         return key.strip(), json.loads(value)
     except json.JSONDecodeError:

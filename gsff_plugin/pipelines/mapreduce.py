@@ -25,8 +25,8 @@ import torch
 from .. import logger
 from ..adapters import load_image
 from ..build.aggregate import WeightSets, aggregate_weights, merge_weight_sets
-from ..build.refine_points import Pairs, WindowCache, WindowPart
 from ..build.register import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
+from ..build.window_cache import Pairs, WindowCache, WindowPart
 from ..devices import resolve_device
 from ..errors import InvalidConfigError
 from ..executors import FAN_IN, Executor, view_chunks

@@ -20,12 +20,12 @@ import torch
 
 from .. import logger
 from ..adapters.triangulation import Tracks, triangulate_known_poses
-from ..config import check_integers
 from ..errors import InvalidConfigError
 from ..features import Extractor, Keypoints
 from ..gsff_map import GSFFMap, Observations
 from ..progress import progress
 from ..query.match import match_descriptors
+from ..settings import check_integers
 from ..views import View
 
 
