@@ -118,6 +118,53 @@ def deferred_imports() -> list[str]:
     return found
 
 
+MAX_LINES = 400
+"""The most lines a module of the distribution has."""
+
+
+def import_cycles(modules: dict[str, Path]) -> list[list[str]]:
+    """The import circles among ``modules`` (dotted name -> source file) through their module-level imports:
+    each set of modules that import one another round (a strongly connected component of two or more, or a module
+    importing itself), its names sorted; ``from X import y`` is an edge to ``X.y`` where that is one of
+    ``modules``, else to ``X``."""
+    edges = {}
+    for name, path in modules.items():
+        targets = set()
+        for _, target, top in imports(name, path):
+            module, _, taken = target.partition(":")
+            if not top:
+                continue
+            if taken and f"{module}.{taken}" in modules:
+                targets.add(f"{module}.{taken}")
+            elif module in modules:
+                targets.add(module)
+        edges[name] = sorted(targets)
+    index, low, stack, on_stack, found = {}, {}, [], set(), []
+
+    def visit(node: str) -> None:  # Tarjan's strongly connected components
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for target in edges[node]:
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in on_stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            component = []
+            while not component or component[-1] != node:
+                component.append(stack.pop())
+                on_stack.discard(component[-1])
+            if len(component) > 1 or node in edges[node]:
+                found.append(sorted(component))
+
+    for name in sorted(modules):
+        if name not in index:
+            visit(name)
+    return sorted(found)
+
+
 def test_every_module_is_found_and_has_a_layer():
     layers = {layer(name) for name in MODULES}
     assert layers == {"package", "core", "adapters", "eval", "pipelines", "cli"}
@@ -141,6 +188,29 @@ def test_the_check_sees_imports_inside_functions(tmp_path):
     found = imports("gsff_plugin.probe", source)
     assert found == [(1, "torch", True), (5, "pycolmap", False), (6, "gsff_plugin.adapters.map_io", False),
                      (7, "gsff_plugin:logger", False), (7, "gsff_plugin:build_map", False)]
+
+
+def test_no_module_level_import_circle():
+    assert import_cycles(MODULES) == []
+
+
+def test_the_cycle_check_finds_a_planted_circle(tmp_path):
+    # two modules importing each other at module level are a circle; the same import inside a function is not
+    first, second = tmp_path / "probe_a.py", tmp_path / "probe_b.py"
+    first.write_text("from .probe_b import g\n\n\ndef f():\n    return g()\n")
+    second.write_text("import os\n\n\ndef g():\n    from .probe_a import f\n    return os.sep, f\n")
+    probes = {"gsff_plugin.probe_a": first, "gsff_plugin.probe_b": second}
+    assert import_cycles(probes) == []
+    second.write_text("import os\n\nfrom . import probe_a\n\n\ndef g():\n    return os.sep, probe_a\n")
+    assert import_cycles(probes) == [["gsff_plugin.probe_a", "gsff_plugin.probe_b"]]
+    # a module importing into the circle is not part of it
+    assert import_cycles({**probes, "gsff_plugin.probe_c": first}) == [["gsff_plugin.probe_a", "gsff_plugin.probe_b"]]
+
+
+def test_no_module_is_over_the_line_limit():
+    long = {str(path.relative_to(ROOT)): count for path in MODULES.values()
+            if (count := len(path.read_text().splitlines())) > MAX_LINES}
+    assert long == {}
 
 
 def test_importing_the_package_leaves_the_host_alone():
