@@ -1,8 +1,9 @@
-"""build_map's one way in (a config, or a preset with overrides) and its baseline selectors (same checks, same
+"""build_map's one way in (a config, or a preset with overrides), its baseline selectors (same checks, same
 hashes, same map folder as SplitGS-Loc / PlugGS-Loc maps)."""
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -12,6 +13,7 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.baselines import SELECTORS
+from gsff_plugin.build.select import select_map_gaussians
 from gsff_plugin.config import BuildConfig
 from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.pipelines.build import build_map
@@ -53,3 +55,24 @@ def test_settings_come_one_way_and_are_checked_before_any_work(scene_dir, tmp_pa
     with pytest.raises(InvalidConfigError):
         build_map(*inputs(scene_dir), tmp_path / "map", device="cpu", **call)
     assert not (tmp_path / "map").exists()
+
+
+def test_main_builds_a_named_conf_and_returns_the_map_folder(scene_dir, tmp_path):
+    from gsff_plugin.pipelines.build import confs, main
+
+    assert sorted(confs) == ["plug", "plug-fast", "split", "split-fast"]
+    assert confs["plug"]["select"] == {"anchors": 16384, "k": 32, "seed": 0}
+    assert confs["split"]["split"] == {"beta": 1.4}
+    conf = copy.deepcopy(confs["plug"])
+    conf["select"]["anchors"], conf["register"]["max_size"] = 300, 96
+    conf["refine_points"]["enabled"], conf["select"]["k"] = False, 8
+    assert conf["register"]["extractor"] == "disk"
+    out = main(conf, *inputs(scene_dir), tmp_path / "map", device="cpu")
+    assert out == tmp_path / "map"
+    record = json.loads((out / "build.json").read_text())
+    assert BuildConfig.from_dict(record["config"]) == CONFIG.with_(register={"precision": "float32",
+                                                                            "sample_at": "centre"})
+    colmap, images, gaussians = inputs(scene_dir)
+    expected = select_map_gaussians(load_gaussians(gaussians), load_views(colmap, images, max_size=96), "plug",
+                                    CONFIG.split, CONFIG.aggregate, CONFIG.select)
+    np.testing.assert_array_equal(read_map(out).xyz, expected.gaussians.means.double().numpy())
