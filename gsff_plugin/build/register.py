@@ -7,9 +7,9 @@ once, at all the points the selected Gaussians need in it.
 
 Where the feature is sampled (``sample_at``): "argmax" is the paper's pixel j*; "centre" samples view i at the
 sub-pixel projection of the Gaussian's centre (the 3D point the map stores), with the same views and
-coefficients. The argmax pixel lies up to a few pixels off that projection (on ``snowmiku_colmap``: median
-0.7 px, 90th percentile 2.5 px), so "centre" describes the image where the map point is; the localizer's
-refinement (``config.LocalizerConfig.refine_iterations``) relies on that.
+coefficients. The argmax pixel lies up to a few pixels off that projection (docs/METHOD.md), so "centre"
+describes the image where the map point is; the localizer's refinement (``config.LocalizerConfig``'s
+``refine_iterations``) relies on that. ``RegisterSettings`` holds the stage's knobs.
 """
 
 from __future__ import annotations

@@ -83,7 +83,7 @@ class WindowPart:
 def valid_windows(points: torch.Tensor, view: View, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The pixels (x, y) ``(N, 2)`` int64 holding the projections of ``points (N, 3)`` in ``view`` and whether
     each window of radius ``radius`` around them is valid ``(N,)``: the point in front of the view and the whole
-    window inside the image (``refinement.window_corners``). The rule for a valid pair."""
+    window inside the image (``query.refine.window_corners``). The rule for a valid pair."""
     pixels, depth = project_to_view(points, view)
     corner, inside = window_corners(pixels, view.width, view.height, radius)
     return corner, (depth > 0) & inside
@@ -134,7 +134,7 @@ class WindowCache:
     """Float16 windows ``(P, S*S, D)`` of descriptors around the centres' projections, for one chunk of pairs
     (all valid: ``searched_pairs``).
 
-    ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``registration.DenseHook``): it
+    ``collect(view_index, dense (D, H, W))`` fills the pairs of that view (a ``register.DenseHook``): it
     ``gather``s them into a ``WindowPart`` and ``write``s that in (the windows, one row per pair, are allocated on
     the first part, ``release`` frees them); a worker of a distributed build gathers the parts of its chunk of
     views, ``join``s them and the driver writes the result. With ``spill`` (a file path) ``write`` puts the rows
@@ -255,7 +255,7 @@ class WindowCache:
 
 def channels_last(dense: torch.Tensor) -> torch.Tensor:
     """``dense (D, H, W)`` as one float16 ``(H * W, D)`` copy: every window row is then one contiguous descriptor
-    (gathering the channels-first map's columns took 2.6 times as long at 7000 pairs of a 480x360 view)."""
+    (faster to gather than the channels-first map's columns, docs/RESULTS.md)."""
     dim, height, width = dense.shape
     flat = torch.empty(height * width, dim, dtype=torch.float16, device=dense.device)
     flat.view(height, width, dim).copy_(dense.permute(1, 2, 0))
@@ -284,7 +284,7 @@ def make_caches(
 
 
 def registration_hook(caches: Sequence[WindowCache]) -> DenseHook:
-    """The ``registration.DenseHook`` that fills, from registration's pass, the first cache and the spilling ones
+    """The ``register.DenseHook`` that fills, from registration's pass, the first cache and the spilling ones
     (one channels-last copy of each dense map for all of them)."""
     filled = [cache for index, cache in enumerate(caches) if index == 0 or cache.spill is not None]
 

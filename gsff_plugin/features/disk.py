@@ -13,8 +13,8 @@ checks them against float32 on real photos.
 ``detect`` without the dense map (the fast and sparse presets) runs the last convolution (the head: 80
 channels in, 128 descriptor channels and the heatmap out, most of float32's work) densely for the heatmap only
 and at the keypoints for their descriptors, and in bfloat16 a copy of the U-Net whose norms and upsampling stay
-in bfloat16 (``_adapt_to_bfloat16``): extraction 2.3 times faster in float32 and 2.1 in bfloat16
-(docs/THROUGHPUT.md). The dense map is kornia's network as it is (its first convolution in float32).
+in bfloat16 (``_adapt_to_bfloat16``); docs/THROUGHPUT.md has the speed. The dense map is kornia's network as
+it is (its first convolution in float32).
 """
 
 from __future__ import annotations
@@ -120,11 +120,8 @@ class DiskExtractor(Extractor):
         channels-last norms and upsampling in bfloat16.
 
         Only for the keypoints of ``detect`` without the dense map (the fast and sparse presets, the SfM map's
-        keypoints): with the head at the keypoints, extraction 0.50 to 0.62 -> 0.25 to 0.28 s per 640x480
-        image on 2 cores. The dense map keeps the stock layers: it feeds the sub-pixel searches of the point
-        refinement and of the localizer's refinement, and with these layers a build on ray workers moved 10.8 %
-        of the demo map's refined points by up to 0.03 units from the single-process build's (3.5e-7 with the
-        stock layers; docs/THROUGHPUT.md).
+        keypoints). The dense map keeps the stock layers: it feeds the sub-pixel searches of the point
+        refinement and of the localizer's refinement, which these layers would move (docs/THROUGHPUT.md).
         """
         unet.path_down[0] = _NormalisedFloat32(unet.path_down[0])
         for block in unet.path_down[1:]:
