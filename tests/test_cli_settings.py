@@ -10,7 +10,9 @@ from gsff_plugin.eval.readers import GT_FORMATS
 from gsff_plugin.cli import build_parser
 from gsff_plugin.cli.options import config_arguments
 from gsff_plugin.config import LOCALIZER_PRESETS, PRESETS, BuildConfig, LocalizerConfig
+from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.features import available_extractors
+from gsff_plugin.pipelines.datasets import parse_override
 from gsff_plugin.settings import knobs
 
 
@@ -104,3 +106,15 @@ def test_the_top_level_parser_loads_no_torch():
     probe = "import sys; from gsff_plugin.cli import build_parser; build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_set_takes_the_nested_names_of_the_build_knobs():
+    args = build_parser("cambridge").parse_args(
+        ["cambridge", "--dataset", "d", "--gaussians", "g", "--outputs", "o", "--set", "select.anchors=60",
+         "register.extractor=aliked-t16", "refine_points.enabled=false"])
+    overrides = dict(args.overrides)
+    assert overrides == {"select.anchors": 60, "register.extractor": "aliked-t16", "refine_points.enabled": False}
+    config = BuildConfig.preset("split", **overrides)
+    assert (config.select.anchors, config.register.extractor, config.refine_points.enabled) == (60, "aliked-t16", False)
+    with pytest.raises(InvalidConfigError, match="no setting 'anchors'; known settings: method, split.beta"):
+        BuildConfig.preset("split", **dict([parse_override("anchors=60")]))

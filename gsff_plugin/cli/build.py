@@ -27,7 +27,7 @@ def register(subparsers) -> None:
 
 
 def add_settings(parser) -> None:
-    """``--method`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig`` setting."""
+    """``--method`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig`` knob (``cli.options``)."""
     from ..config import PRESETS, BuildConfig
     from .options import add_config_arguments
 
