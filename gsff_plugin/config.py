@@ -22,7 +22,7 @@ from .build.split import SplitSettings
 from .errors import InvalidConfigError
 from .features import PRECISIONS
 from .query.refine import MAX_POINTS
-from .settings import check_choice, check_integers, check_number, knobs, nested_class, replace_knobs
+from .settings import check_choice, check_integers, check_number, nested_class, replace_knobs
 
 PLUG_ANCHORS = 16384
 """STDLoc's number of anchors, used by PlugGS-Loc; SplitGS-Loc uses twice as many (paper, impl. details)."""
@@ -99,10 +99,9 @@ class BuildConfig:
         return BuildConfig().with_(**named)
 
     def __str__(self) -> str:
-        names = [name for name, _ in knobs(BuildConfig)]
-        width = max(len(name) for name in names)
-        values = {name: value for name, value in _flatten(self.to_dict())}
-        return "\n".join(f"{name:>{width}}: {values[name]}" for name in names)
+        named = _flatten(self.to_dict())
+        width = max(len(name) for name, _ in named)
+        return "\n".join(f"{name:>{width}}: {value}" for name, value in named)
 
 
 def _flatten(values: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
