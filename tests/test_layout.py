@@ -2,7 +2,8 @@
 
 Layers: the core (method modules of ``gsff_plugin``: tensors only), the adapters (``gsff_plugin.adapters``, every
 format) and eval (``gsff_plugin.eval``: readers, metrics, reports, plots) import the core; the pipelines
-(``gsff_plugin.pipelines``) import all three; the CLI sits on top. ``python tests/test_layout.py`` prints each
+(``gsff_plugin.pipelines``) import all three; the CLI sits on top. No module-level imports go round in a circle,
+and no module is over ``MAX_LINES`` lines. ``python tests/test_layout.py`` prints each
 layer and what it imports (``--modules``: every module and the project modules it imports).
 """
 
