@@ -109,7 +109,8 @@ def method_label(config: BuildConfig) -> str:
     """The paper's name of a build's method, with its extractor when that is not the default one:
     ``split`` -> SplitGS-Loc, ``plug`` with aliked-t16 -> PlugGS-Loc (aliked-t16)."""
     label = METHOD_LABELS[config.method]
-    return label if config.extractor == DEFAULT_EXTRACTOR else f"{label} ({config.extractor})"
+    extractor = config.register.extractor
+    return label if extractor == DEFAULT_EXTRACTOR else f"{label} ({extractor})"
 
 
 def format_duration(seconds: float) -> str:

@@ -102,7 +102,7 @@ def test_descriptor_files_agree_and_build_record_is_complete(demo_run):
     counts = stats["counts"]
     assert counts["input"] >= counts["after_prefilter"] and counts["children"] == 3 * counts["after_prefilter"]
     assert counts["valid"] >= counts["selected"] == summary["map_points"]
-    assert record["config"]["method"] == "split" and record["config"]["beta"] == 1.4
+    assert record["config"]["method"] == "split" and record["config"]["split"]["beta"] == 1.4
 
 
 def test_gaussians_in_another_frame_stop_the_build_with_a_clear_error(demo_run, tmp_path):
@@ -152,7 +152,7 @@ def test_interrupted_build_leaves_no_map_and_existing_output_is_kept(demo_run, t
     monkeypatch.setattr(build, "register_descriptors", interrupted)
     with pytest.raises(KeyboardInterrupt):
         build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", tmp_path / "map",
-                        config=BuildConfig.preset("plug", anchors=64), run=CPU)
+                        config=BuildConfig.preset("plug", select={"anchors": 64}), run=CPU)
     assert list(tmp_path.iterdir()) == []
 
     existing = demo_run[0] / "map"
@@ -186,7 +186,7 @@ def no_work(monkeypatch):
 
 def _build(build, scene, out, overwrite=False, **settings):
     return build.build_map(scene / "sparse", scene / "images", scene / "gaussians.ply", out,
-                           config=BuildConfig(**settings), run=RunSettings(device="cpu", overwrite=overwrite))
+                           config=BuildConfig().with_(**settings), run=RunSettings(device="cpu", overwrite=overwrite))
 
 
 @pytest.mark.parametrize("target, reason", [
@@ -321,7 +321,7 @@ def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no
     from gsff_plugin.errors import InvalidConfigError
 
     with pytest.raises(InvalidConfigError, match="max_size = 8 px is too small.*at least 32"):
-        _build(no_work, scene_copy, scene_copy.parent / "map", max_size=8)
+        _build(no_work, scene_copy, scene_copy.parent / "map", register={"max_size": 8})
     if not torch.cuda.is_available():
         with pytest.raises(InvalidConfigError, match="--device cuda"):
             no_work.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
@@ -343,8 +343,9 @@ def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
     logger.addHandler(caplog.handler)
     try:
         gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                             tmp_path / "map", run=CPU,
-                             config=BuildConfig.preset("plug", anchors=2048, extractor="aliked-t16", max_size=64))
+                             tmp_path / "map", run=CPU, config=BuildConfig.preset(
+                                 "plug", select={"anchors": 2048},
+                                 register={"extractor": "aliked-t16", "max_size": 64}))
     finally:
         logger.removeHandler(caplog.handler)
     record = json.loads((tmp_path / "map" / "build.json").read_text())
@@ -387,7 +388,7 @@ def test_nerfstudio_export_builds_with_the_transforms_option(scene_copy, tmp_pat
     class Stop(Exception):
         pass
 
-    def stop(gaussians, views, config):
+    def stop(gaussians, *settings, **kwargs):
         captured["means"] = gaussians.means
         raise Stop
 

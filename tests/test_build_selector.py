@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -11,12 +12,14 @@ from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.synthetic_io import write_scene
 
 from gsff_plugin.baselines import SELECTORS
+from gsff_plugin.build.select import select_map_gaussians
 from gsff_plugin.config import BuildConfig, RunSettings
 from gsff_plugin.errors import InvalidConfigError
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.synthetic import make_scene
 
-CONFIG = BuildConfig.preset("plug", anchors=300, k=8, max_size=96, refine_points=False)  # maps = their selections
+CONFIG = BuildConfig.preset("plug", select={"anchors": 300, "k": 8}, register={"max_size": 96},
+                            refine_points={"enabled": False})  # maps = their selections
 CPU = RunSettings(device="cpu")
 
 
@@ -36,7 +39,9 @@ def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp
     expected = SELECTORS[selector](load_gaussians(gaussians), load_views(colmap, images, max_size=96), CONFIG)
     np.testing.assert_array_equal(gsff_map.xyz, expected.gaussians.means.double().numpy())
     record = json.loads((tmp_path / "map" / "build.json").read_text())
-    assert record["config"]["method"] == selector and record["config"]["anchors"] == 300
+    assert record["config"]["selector"] == selector and record["config"]["method"] == "plug"
+    ran = CONFIG.with_(register={"precision": "float32", "sample_at": "centre"})  # what "auto" resolved to
+    assert BuildConfig.from_dict(record["config"]) == ran
     assert set(record["stats"]["inputs"]["sha256"]) == {"gaussians.ply", *(p.name for p in colmap.iterdir())}
     np.testing.assert_array_equal(read_map(tmp_path / "map").xyz, gsff_map.xyz)
 
@@ -45,3 +50,24 @@ def test_an_unknown_selector_is_refused_before_any_work(scene_dir, tmp_path):
     with pytest.raises(InvalidConfigError, match="selector = 'nearest' is unknown"):
         build_map(*inputs(scene_dir), tmp_path / "map", config=CONFIG, run=CPU, selector="nearest")
     assert not (tmp_path / "map").exists()
+
+
+def test_main_builds_a_named_conf_and_returns_the_map_folder(scene_dir, tmp_path):
+    from gsff_plugin.pipelines.build import confs, main
+
+    assert sorted(confs) == ["plug", "plug-fast", "split", "split-fast"]
+    assert confs["plug"]["select"] == {"anchors": 16384, "k": 32, "seed": 0}
+    assert confs["split"]["split"] == {"beta": 1.4}
+    conf = copy.deepcopy(confs["plug"])
+    conf["select"]["anchors"], conf["register"]["max_size"] = 300, 96
+    conf["refine_points"]["enabled"], conf["select"]["k"] = False, 8
+    assert conf["register"]["extractor"] == "disk"
+    out = main(conf, *inputs(scene_dir), tmp_path / "map", run=CPU)
+    assert out == tmp_path / "map"
+    record = json.loads((out / "build.json").read_text())
+    assert BuildConfig.from_dict(record["config"]) == CONFIG.with_(register={"precision": "float32",
+                                                                            "sample_at": "centre"})
+    colmap, images, gaussians = inputs(scene_dir)
+    expected = select_map_gaussians(load_gaussians(gaussians), load_views(colmap, images, max_size=96), "plug",
+                                    CONFIG.split, CONFIG.aggregate, CONFIG.select)
+    np.testing.assert_array_equal(read_map(out).xyz, expected.gaussians.means.double().numpy())

@@ -410,13 +410,14 @@ def test_7scenes_cli_prints_and_writes_the_papers_table(tmp_path, monkeypatch, c
     out = tmp_path / "outputs"
     code = main(["7scenes", "--dataset", str(tmp_path), "--pgt", str(tmp_path / "pgt"), "--gaussians",
                  str(tmp_path / "3dgs" / "{scene}.ply"), "--outputs", str(out), "--train-poses", "dslam",
-                 "--set", "anchors=4096", "tau=0.2", "--device", "cpu", "--localizer-preset", "fast"])
+                 "--set", "select.anchors=4096", "aggregate.tau=0.2", "--device", "cpu",
+                 "--localizer-preset", "fast"])
     assert code == 0
     assert [build["scene"] for build in fake.builds] == ["chess", "fire"]
     chess = fake.builds[0]
     assert chess["colmap_dir"] == out / "chess" / "model_train" and chess["images_dir"] == tmp_path / "chess"
     assert chess["gaussians"] == tmp_path / "3dgs" / "chess.ply"
-    assert chess["config"] == BuildConfig.preset("split", anchors=4096, tau=0.2)
+    assert chess["config"] == BuildConfig.preset("split", **{"select.anchors": 4096, "aggregate.tau": 0.2})
     assert chess["run"] == fake.localizations[0]["run"] == RunSettings(device="cpu")
     assert fake.localizations[0]["config"] == LocalizerConfig.preset("fast")
 
@@ -501,14 +502,14 @@ def test_one_gaussians_path_for_several_scenes_is_refused(tmp_path):
 
 
 def test_method_labels_durations_and_settings_on_the_command_line():
-    assert method_label(BuildConfig.preset("split", anchors=4096)) == "SplitGS-Loc"
+    assert method_label(BuildConfig.preset("split", select={"anchors": 4096})) == "SplitGS-Loc"
     assert method_label(BuildConfig.preset("plug-fast")) == "PlugGS-Loc (aliked-t16)"
     assert [format_duration(s) for s in (42.4, 390.0, 54000.0)] == ["42 s", "6.5 min", "15.0 h"]
-    assert parse_override("extractor=aliked-t16") == ("extractor", "aliked-t16")
-    assert parse_override("beta=1.2") == ("beta", 1.2)
+    assert parse_override("register.extractor=aliked-t16") == ("register.extractor", "aliked-t16")
+    assert parse_override("split.beta=1.2") == ("split.beta", 1.2)
     with pytest.raises(argparse.ArgumentTypeError, match="KEY=VALUE"):
         parse_override("anchors")
-    with pytest.raises(InvalidConfigError, match=r"unknown build setting\(s\) \['anchor'\]"):
+    with pytest.raises(InvalidConfigError, match=r"BuildConfig has no setting 'anchor'; known settings: method, "):
         main(["--debug", "cambridge", "--dataset", "d", "--gaussians", "g", "--outputs", "o", "--set", "anchor=4"])
 
 

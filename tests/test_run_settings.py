@@ -105,7 +105,7 @@ def test_the_build_logs_its_settings_as_one_block_after_the_input_checks(tmp_pat
     from gsff_plugin.synthetic import make_scene
 
     scene = write_scene(make_scene("tiny", 0, num_train=3, num_query=1), tmp_path / "scene")
-    config = BuildConfig.preset("plug", anchors=64)
+    config = BuildConfig.preset("plug", select={"anchors": 64})
 
     def stop(*args, **kwargs):
         raise Stop
@@ -119,7 +119,8 @@ def test_the_build_logs_its_settings_as_one_block_after_the_input_checks(tmp_pat
                                 config=config, run=RunSettings(device="cpu"))
             messages = [record.getMessage() for record in caplog.records]
             assert f"building a PlugGS-Loc map with these settings:\n{config}" in messages
-            assert str(config).splitlines()[0] == "             method: plug"
+            lines = str(config).splitlines()  # one knob a line, names right-aligned, method first
+            assert lines[0].strip() == "method: plug" and len({line.index(": ") for line in lines}) == 1
             caplog.clear()
             missing = sorted((scene / "images" / "train").glob("*.png"))[0]
             missing.unlink()

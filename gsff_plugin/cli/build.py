@@ -23,7 +23,7 @@ def register(subparsers) -> None:
 
 def add_settings(parser) -> None:
     """The run flags (``common``), ``--preset`` (a preset of ``config.PRESETS``) and one flag per ``BuildConfig``
-    setting."""
+    knob (``cli.options``)."""
     from ..config import PRESETS, BuildConfig
     from .options import add_config_arguments
 

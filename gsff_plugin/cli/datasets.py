@@ -11,10 +11,11 @@ from .common import LOCALIZER_PRESET_HELP, PRESET_HELP, add_run_arguments, run_s
 
 
 def parse_override(text: str) -> tuple[str, object]:
-    """``"anchors=4096"`` -> ("anchors", 4096): the value as JSON (numbers, true/false) or else as a string."""
+    """``"select.anchors=4096"`` -> ("select.anchors", 4096): a build knob by its dotted name (``config.BuildConfig``),
+    the value as JSON (numbers, true/false) or else as a string."""
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
-        raise argparse.ArgumentTypeError(f"{text!r}: write a build setting as KEY=VALUE, e.g. anchors=4096")
+        raise argparse.ArgumentTypeError(f"{text!r}: write a build setting as KEY=VALUE, e.g. select.anchors=4096")
     try:
         return key.strip(), json.loads(value)
     except json.JSONDecodeError:
@@ -29,7 +30,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", nargs="+", metavar="SCENE",
                         help="scene folder names to run (default: every scene of the dataset found under --dataset)")
     parser.add_argument("--set", dest="overrides", type=parse_override, nargs="+", default=[], metavar="KEY=VALUE",
-                        help="build settings replacing the preset's, e.g. anchors=4096 tau=0.1 extractor=aliked-n16")
+                        help="build settings replacing the preset's, by their dotted names, e.g. select.anchors=4096 "
+                             "aggregate.tau=0.1 register.extractor=aliked-n16")
     parser.set_defaults(add_settings=add_settings)
 
 
@@ -84,7 +86,7 @@ def _settings(args) -> dict:
     the build preset; an unknown one is an InvalidConfigError naming the known ones)."""
     from ..config import BuildConfig, LocalizerConfig
 
-    build = BuildConfig.from_dict({**BuildConfig.preset(args.preset).to_dict(), **dict(args.overrides)})
+    build = BuildConfig.preset(args.preset, **dict(args.overrides))
     return dict(build=build,
                 localizer=LocalizerConfig.preset(args.localizer_preset), run=run_settings(args))
 

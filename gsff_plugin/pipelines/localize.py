@@ -150,7 +150,7 @@ def _check_map(gsff_map: GSFFMap, map_dir: Path, config: LocalizerConfig, device
     if extractor.dim != gsff_map.descriptor_dim:
         raise MapFormatError(
             f"{map_dir}: the map's descriptors are {gsff_map.descriptor_dim}-D but its extractor "
-            f"{gsff_map.extractor} gives {extractor.dim}-D ones; rebuild the map (gsff build --features "
+            f"{gsff_map.extractor} gives {extractor.dim}-D ones; rebuild the map (gsff build --extractor "
             f"{gsff_map.extractor})"
         )
     alignment = (gsff_map.stats or {}).get("alignment") or {}
