@@ -1,4 +1,5 @@
-"""``gsff`` ends every user mistake in one line and exit code 2, Ctrl-C in one line and 130; bugs keep a traceback.
+"""``gsff`` ends every user mistake in one line and exit code 2, Ctrl-C in one line and 130, SIGTERM in one line
+and 143; bugs keep a traceback.
 
 End to end through the installed ``gsff`` command in a subprocess, and through ``main`` with a subcommand that
 raises.
@@ -8,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -119,3 +121,35 @@ def test_ctrl_c_during_build_prints_one_line_exits_130_and_leaves_nothing(tmp_pa
             "--out", "map", "--device", "cpu"]  # fmt: skip
     code, stderr = interrupt(args, tmp_path)
     assert_interrupted(code, stderr, tmp_path, {"scene"})
+
+
+@pytest.mark.slow
+def test_sigterm_during_the_point_refinement_unwinds_like_ctrl_c_and_removes_the_window_files(tmp_path):
+    # what kill, timeout, Slurm and docker stop send: one line, exit 143, no native stack dump (pycolmap's failure
+    # handler), no output folder, and the temporary window folder of the point refinement removed
+    from gsff_plugin.adapters.synthetic_io import write_scene
+
+    from gsff_plugin.synthetic import make_scene
+
+    write_scene(make_scene("tiny", 0, num_train=4, num_query=1), tmp_path / "scene")
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    args = ["build", "--colmap", "scene/sparse", "--images", "scene/images", "--gaussians", "scene/gaussians.ply",
+            "--out", "map", "--device", "cpu", "--refine-points-memory-mb", "1"]  # fmt: skip
+    process = subprocess.Popen([GSFF, *args], cwd=tmp_path, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                               text=True, env={**os.environ, "TMPDIR": str(scratch)})
+    stderr = []
+    reader = threading.Thread(target=lambda: stderr.extend(iter(lambda: process.stderr.read(1), "")), daemon=True)
+    reader.start()
+    deadline = time.monotonic() + 240
+    while not any(name.startswith("gsff-windows-") for name in os.listdir(scratch)):  # the windows' folder is made
+        assert process.poll() is None and time.monotonic() < deadline, "".join(stderr)
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    code = process.wait(timeout=120)
+    reader.join(timeout=10)
+    text = "".join(stderr)
+    assert code == 143, text
+    assert "SIGTERM (@" not in text and "Traceback" not in text and "stack trace" not in text, text
+    assert len(error_lines(text)) == 1 and error_lines(text)[0].endswith("] terminated (SIGTERM)"), text
+    assert set(os.listdir(tmp_path)) == {"scene", "tmp"} and os.listdir(scratch) == []

@@ -8,7 +8,9 @@ flags made from the settings dataclasses: its presets', ``cli.options``' generat
 
 Errors end in one line on stderr, never a traceback (``gsff --debug`` shows it): a :class:`GSFFError` (a mistake
 in a setting or an input, the message naming it and the fix) and an ``OSError`` on a named path (missing,
-unreadable, disk full) exit with code 2, Ctrl-C with 130. Any other exception is a bug and keeps its traceback.
+unreadable, disk full) exit with code 2, Ctrl-C with 130. SIGTERM (what ``kill``, ``timeout``, Slurm and
+``docker stop`` send) unwinds like Ctrl-C, so the same temporaries are removed and a batch keeps what it wrote,
+and exits with 143. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 
 from .. import __version__, logger
@@ -56,15 +59,31 @@ GOMP_SPINCOUNT = 100000
 """Spins of an idle OpenMP thread before it sleeps, for the ``gsff`` process (``main``)."""
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
-"""Exit codes: a user's mistake (also argparse's for bad arguments), and Ctrl-C (128 + SIGINT, as shells do)."""
+EXIT_TERMINATED = 143
+"""Exit codes: a user's mistake (also argparse's for bad arguments), Ctrl-C and SIGTERM (128 + the signal's
+number, as shells do)."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread where the signal arrives: every handler of Ctrl-C handles it too."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
+def _take_sigterm():
+    """Install ``_raise_terminated`` for SIGTERM and return the handler it replaced. pycolmap is imported first:
+    importing it installs a native failure handler for SIGTERM that prints a stack dump and exits."""
+    import pycolmap  # noqa: F401  (see the docstring)
+
+    return signal.signal(signal.SIGTERM, _raise_terminated)
 
 
 def main(argv: list[str] | None = None) -> int:
     # How long an idle OpenMP thread spins before it sleeps (GNU OpenMP, torch's on Linux), set for this process
     # before torch loads (the subcommands import it on use); a user's own setting wins, the library sets none.
-    # Measured on 2 cores (docs/RASTER.md): passive waiting makes the rasterizer's many small operations 1.7x
-    # slower, the default spin makes registration 1.4x slower; 100000 spins are as fast as the better of the two
-    # in both. Beside a busy core spinning threads are slow, which the thread policy avoids (cli.threads).
+    # Why this number: docs/RASTER.md.
     os.environ.setdefault("GOMP_SPINCOUNT", str(GOMP_SPINCOUNT))
     argv = sys.argv[1:] if argv is None else list(argv)
     args = None
@@ -77,7 +96,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.quiet:
             logger.setLevel(logging.WARNING)
         apply_thread_policy()
-        return int(args.func(args) or 0)
+        previous = _take_sigterm()
+        try:
+            return int(args.func(args) or 0)
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     except GSFFError as error:
         if args is not None and args.debug:
             raise
@@ -88,11 +111,12 @@ def main(argv: list[str] | None = None) -> int:
             raise
         logger.error("%s; check that path (gsff --debug shows where it failed)", error)
         return EXIT_USER_ERROR
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as stop:
         if args is not None and args.debug:
             raise
-        logger.error("interrupted")
-        return EXIT_INTERRUPTED
+        terminated = isinstance(stop, Terminated)
+        logger.error("terminated (SIGTERM)" if terminated else "interrupted")
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     finally:
         stop_thread_policy()
 
