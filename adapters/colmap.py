@@ -9,6 +9,8 @@ matches ``K``. Other models raise UnsupportedCameraError.
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -20,7 +22,7 @@ from gsff_plugin.errors import InputFileError, NameMismatchError, UnsupportedCam
 from gsff_plugin.views import View, scale_intrinsics, working_size
 
 from .atomic import atomic_folder
-from .colmap_files import check_binary_model
+from .colmap_files import check_binary_file, check_binary_model
 
 # Model name -> indices of (k1, k2, p1, p2) in the camera's params (None: that coefficient is 0).
 _DISTORTION_PARAMS = {
@@ -54,6 +56,29 @@ def pinhole_and_distortion(camera: pycolmap.Camera) -> tuple[np.ndarray, tuple[f
     return np.asarray(camera.calibration_matrix(), dtype=np.float64), coefficients if any(
         coefficients
     ) else ()
+
+
+def read_cameras(path: str | Path) -> dict[int, pycolmap.Camera]:
+    """Camera id -> camera of a COLMAP ``cameras.bin`` or ``cameras.txt`` read on its own (a folder without
+    ``images``, as some datasets ship it). pycolmap reads whole models only: the file is read beside the other
+    files of an empty model in a temporary folder. InputFileError if it is missing, truncated or unreadable."""
+    path = Path(path)
+    if path.name not in ("cameras.bin", "cameras.txt") or not path.is_file():
+        raise InputFileError(f"{path}: expected a COLMAP cameras.bin or cameras.txt file")
+    if path.suffix == ".bin":
+        check_binary_file(path)
+    with tempfile.TemporaryDirectory(prefix="gsff-cameras-") as tmp:
+        empty = pycolmap.Reconstruction()
+        if path.suffix == ".bin":
+            empty.write_binary(tmp)
+        else:
+            empty.write_text(tmp)
+        shutil.copyfile(path, Path(tmp) / path.name)
+        try:
+            cameras = pycolmap.Reconstruction(tmp).cameras
+        except (ValueError, RuntimeError) as error:
+            raise InputFileError(f"{path}: cannot read the COLMAP cameras ({error})") from error
+        return {camera_id: pycolmap.Camera(camera.todict()) for camera_id, camera in cameras.items()}
 
 
 def read_reconstruction(colmap_dir: str | Path) -> pycolmap.Reconstruction:
@@ -153,18 +178,27 @@ def write_colmap_model(
     points_xyz: np.ndarray | None = None,
     points_rgb: np.ndarray | None = None,
     overwrite: bool = False,
+    camera: pycolmap.Camera | None = None,
 ) -> pycolmap.Reconstruction:
     """Write views as a binary COLMAP model: PINHOLE cameras (``K``, width, height of each view; views with
     equal intrinsics share a camera), images with their poses, and optionally ``points_xyz (N,3)`` with
-    ``points_rgb (N,3) uint8`` as points3D without tracks. The folder is written atomically; an existing
-    ``out_dir`` raises OutputExistsError unless ``overwrite`` (then it is replaced as a whole).
+    ``points_rgb (N,3) uint8`` as points3D without tracks. ``camera``: one COLMAP camera (any model, its
+    distortion kept) that every image is written with instead, as camera 1; the views' ``K`` are then unused.
+    The folder is written atomically; an existing ``out_dir`` raises OutputExistsError unless ``overwrite``
+    (then it is replaced as a whole).
     """
     reconstruction = pycolmap.Reconstruction()
     camera_ids: dict[tuple, int] = {}
+    if camera is not None:
+        shared = pycolmap.Camera(camera.todict())
+        shared.camera_id = 1
+        reconstruction.add_camera_with_trivial_rig(shared)
     for image_id, view in enumerate(views, start=1):
         K = np.asarray(view.K, dtype=np.float64)
         key = (view.width, view.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
-        if key not in camera_ids:
+        if camera is not None:
+            camera_ids[key] = 1
+        elif key not in camera_ids:
             camera_ids[key] = len(camera_ids) + 1
             reconstruction.add_camera_with_trivial_rig(
                 pycolmap.Camera(

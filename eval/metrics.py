@@ -153,6 +153,17 @@ def recall(errors: PoseErrors, thresholds: Iterable[Threshold]) -> dict[str, flo
     }
 
 
+def recall_by_group(errors: PoseErrors, groups: dict[str, str], threshold: Threshold) -> dict[str, float]:
+    """``{group: recall at threshold over the queries of that group}``; ``groups``: query name -> group (queries
+    not in it belong to none)."""
+    by_group = {}
+    for group in sorted(set(groups.values())):
+        mask = np.array([groups.get(name) == group for name in errors.names], dtype=bool)
+        hit = (errors.t_err[mask] < threshold.t_m) & (errors.r_err[mask] < threshold.r_deg)
+        by_group[group] = float(np.mean(hit))
+    return by_group
+
+
 def summarize(errors: PoseErrors, extra_thresholds: Iterable[Threshold] = ()) -> dict:
     """The JSON report of one scene: counts, medians (cm, deg) and recall at hloc's and ``extra`` thresholds.
 

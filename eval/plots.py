@@ -119,6 +119,23 @@ def plot_cumulative(errors_by_scene: Mapping[str, PoseErrors], path: str | Path)
     _save(figure, path)
 
 
+def plot_error_against_size(series: Mapping[str, list[tuple[float, float, float]]], path: str | Path) -> None:
+    """Median translation (cm) and rotation (deg) error against map size (MB), one line per series: ``series``
+    maps a label to its ``(map MB, median cm, median deg)`` points (drawn in order of size)."""
+    figure, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    for label, points in series.items():
+        sizes, t_cm, r_deg = zip(*sorted(points), strict=True) if points else ((), (), ())
+        axes[0].plot(sizes, t_cm, "o-", label=label)
+        axes[1].plot(sizes, r_deg, "o-", label=label)
+    for axis, unit in zip(axes, ("median translation error (cm)", "median rotation error (deg)"), strict=True):
+        axis.set_xlabel("map size (MB)")
+        axis.set_ylabel(unit)
+        axis.grid(alpha=0.3)
+    axes[0].legend()
+    figure.tight_layout()
+    _save(figure, path)
+
+
 def _save(figure, path: str | Path) -> None:
     try:
         with atomic_path(path) as temporary:

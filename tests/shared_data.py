@@ -1,10 +1,12 @@
-"""Paths of the project's shared test data (``../shared/data`` beside the checkout) and skip markers for it."""
+"""Paths of the project's shared test data (``$GSFF_DATA``, else ``../shared/data`` beside the checkout, as the
+benchmarks' ``--data``) and skip markers for it."""
 
+import os
 from pathlib import Path
 
 import pytest
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = Path(os.environ.get("GSFF_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
 REAL = DATA / "real"
 LUND = REAL / "lund_door"
 SNOWMIKU = REAL / "snowmiku"

@@ -7,22 +7,22 @@ VmHWM) stands in, which also counts the heap's slack (the aggregation's bound is
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 
-from gsff_plugin.build.aggregate import aggregate_hits
+from gsff_plugin.build.aggregate import aggregate_hits, aggregation_peak_bytes
+from gsff_plugin.memory import reset_peak, resident_kib
 from gsff_plugin.raster import view_max_weights
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from aggregation_memory import fake_hits, model_bytes, resident_kib  # noqa: E402
-from raster import surface_scene, view  # noqa: E402
+from gsff_plugin.synthetic.hits import random_view_hits
+from gsff_plugin.synthetic.room import room_view, surface_scene
 
 pytestmark = pytest.mark.gpu
 
 MiB = 2**20
+
+
+def fake_hits(num_gaussians: int, num_views: int, hits_per_view: int):
+    return random_view_hits(num_gaussians, range(num_views), hits_per_view, torch.Generator().manual_seed(0))
 
 
 def view_bound(num_gaussians: int, pairs: int) -> int:
@@ -37,7 +37,7 @@ def aggregation_bound(num_gaussians: int, entries: int, hits_per_view: int, devi
     The CPU stand-in's resident set also holds the heap's fragmentation (measured 1.4-1.6 times the model at
     150k hits a view): twice the model there."""
     factor = 1.25 if device.type == "cuda" else 2.0
-    return int(factor * model_bytes(num_gaussians, entries, hits_per_view)) + 16 * MiB
+    return int(factor * aggregation_peak_bytes(num_gaussians, entries, hits_per_view)) + 16 * MiB
 
 
 def peak_bytes(device: torch.device, run):
@@ -49,7 +49,7 @@ def peak_bytes(device: torch.device, run):
         result = run()
         torch.cuda.synchronize()
         return result, torch.cuda.max_memory_allocated() - before
-    Path("/proc/self/clear_refs").write_text("5")  # reset the high-water mark to the current resident set
+    reset_peak()  # the high-water mark to the current resident set
     before = resident_kib("VmRSS")
     result = run()
     return result, (resident_kib("VmHWM") - before) * 1024
@@ -57,15 +57,15 @@ def peak_bytes(device: torch.device, run):
 
 @pytest.fixture(scope="module")
 def room(gpu_device):
-    """benchmarks/raster.py's room scene with 3M Gaussians, on the device."""
+    """The rasterizer benchmark's room scene (``synthetic.room``) with 3M Gaussians, on the device."""
     return surface_scene(3_000_000, seed=5).to(gpu_device)
 
 
 @pytest.mark.parametrize("size", [(640, 480), (1024, 768)])
 def test_one_3m_gaussian_view_stays_under_its_bound(room, gpu_device, size):
     width, height, gaussians = *size, room
-    K, pose = view(0, width, height)
-    view_max_weights(gaussians, *view(0, 64, 48), 64, 48)  # warm-up (kernels, allocator)
+    K, pose = room_view(0, width, height)
+    view_max_weights(gaussians, *room_view(0, 64, 48), 64, 48)  # warm-up (kernels, allocator)
     hits, peak = peak_bytes(gpu_device, lambda: view_max_weights(gaussians, K, pose, width, height))
     assert len(hits) > 100_000  # a real view: most of the room is seen
     bound = view_bound(len(gaussians), hits.stats["pairs"])

@@ -4,7 +4,7 @@ Each test runs on the CPU in CI ("cpu") and, marked ``gpu``, on the ``gpu_device
 ``GSFF_GPU_TESTS_ON_CPU=1``, which checks the tests' logic). The compiled Triton kernel is the "triton" backend
 on CUDA (on a CPU it needs ``TRITON_INTERPRET=1`` set before the run).
 
-References: the float64 sequential oracle (tests/raster_oracle.py), the torch backend on the CPU, and a float64
+References: the float64 sequential oracle (gsff_plugin/raster/reference.py), the torch backend on the CPU, and a float64
 brute-force nearest neighbour.
 """
 
@@ -13,13 +13,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from raster_oracle import oracle_rasterize
 from test_matching import brute_force, check, unit_rows
 from test_raster import HEIGHT, POSE, WIDTH, K, make, random_scene, surface_scene
 
 from gsff_plugin.gaussians import Gaussians
 from gsff_plugin.query.match import match_descriptors, prepare_map
 from gsff_plugin.raster import render, view_max_weights
+from gsff_plugin.raster.reference import oracle_rasterize
 
 WEIGHT_ATOL = 1e-6
 """Max weights against the float64 oracle (float32 compositing of up to a few hundred layers)."""

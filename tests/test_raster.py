@@ -1,4 +1,4 @@
-"""gsff_plugin.raster (torch backend) against the float64 sequential oracle in tests/raster_oracle.py."""
+"""gsff_plugin.raster (torch backend) against the float64 sequential oracle in gsff_plugin/raster/reference.py."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from raster_oracle import oracle_project, oracle_rasterize
 
 from gsff_plugin.errors import InvalidConfigError, InvalidViewError
 from gsff_plugin.gaussians import Gaussians, matrix_to_quaternion
 from gsff_plugin.raster import gaussian_shapes, project, projection, render, view_max_weights
 from gsff_plugin.raster import weights as raster_weights
+from gsff_plugin.raster.reference import oracle_project, oracle_rasterize
 from gsff_plugin.raster.render import sh_colors
 
 

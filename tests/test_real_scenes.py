@@ -1,17 +1,18 @@
-"""Real-image scenes: Inria cameras.json poses, cameras.bin, hold-out, the prepared folders (lund_door,
-snowmiku_colmap), and points triangulated on distorted snowmiku photos against the original SfM points."""
+"""Real-image scenes (``gsff_plugin.adapters.real_scenes``): Inria cameras.json poses, cameras.bin read on its
+own, hold-out, the prepared folders (lund_door, snowmiku_colmap), and points triangulated on distorted snowmiku
+photos against the original SfM points."""
 
 import numpy as np
 import pytest
 import torch
 from gsff_plugin.adapters import load_gaussians, load_views, read_reconstruction
-from real_scenes import (
+from gsff_plugin.adapters.colmap import read_cameras
+from gsff_plugin.adapters.real_scenes import (
     drop_isolated_points,
     held_out,
     poses_from_inria_cameras,
     prepare_lund_door,
     prepare_snowmiku_colmap,
-    read_cameras_bin,
     read_scene,
     snowmiku_camera,
     write_model,
@@ -42,7 +43,7 @@ def test_inria_cameras_json_matches_the_colmap_model():
 
 @needs_snowmiku
 def test_snowmiku_camera_is_the_undistorted_models_focal_with_its_distortion():
-    (original,) = read_cameras_bin(SNOWMIKU / "distorted_sparse_0" / "cameras.bin").values()
+    (original,) = read_cameras(SNOWMIKU / "distorted_sparse_0" / "cameras.bin").values()
     assert (original.model_name, original.width, original.height) == ("SIMPLE_RADIAL", 4032, 3024)
     np.testing.assert_allclose(original.params, [3276.92, 2016, 1512, 0.03212], atol=5e-3)
     camera = snowmiku_camera(SNOWMIKU)
@@ -55,7 +56,32 @@ def test_snowmiku_camera_is_the_undistorted_models_focal_with_its_distortion():
 def test_cameras_bin_truncated_is_an_input_error(tmp_path):
     (tmp_path / "cameras.bin").write_bytes(b"\x01\x00\x00\x00\x00\x00\x00\x00\x01\x00")
     with pytest.raises(InputFileError, match="cameras.bin"):
-        read_cameras_bin(tmp_path / "cameras.bin")
+        read_cameras(tmp_path / "cameras.bin")
+
+
+def test_cameras_read_on_their_own_keep_model_and_params(tmp_path):
+    """A cameras.bin / cameras.txt without images beside it, written by pycolmap, reads back exactly."""
+    import pycolmap
+
+    written = pycolmap.Reconstruction()
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=4032, height=3024, params=[3276.9, 2016, 1512, 0.032],
+                             camera_id=7)
+    written.add_camera_with_trivial_rig(camera)
+    for kind in ("bin", "txt"):
+        folder = tmp_path / kind
+        folder.mkdir()
+        if kind == "bin":
+            written.write_binary(str(folder))
+        else:
+            written.write_text(str(folder))
+        for other in folder.iterdir():
+            if other.name != f"cameras.{kind}":
+                other.unlink()
+        ((camera_id, read),) = read_cameras(folder / f"cameras.{kind}").items()
+        assert (camera_id, read.model_name, read.width, read.height) == (7, "SIMPLE_RADIAL", 4032, 3024)
+        np.testing.assert_array_equal(read.params, [3276.9, 2016, 1512, 0.032])
+    with pytest.raises(InputFileError, match="cameras.bin or cameras.txt"):
+        read_cameras(tmp_path / "bin" / "images.bin")
 
 
 def test_drop_isolated_points_grid_with_outliers():

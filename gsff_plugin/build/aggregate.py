@@ -268,3 +268,9 @@ def _compact_pixels(pixels: torch.Tensor) -> torch.Tensor:
     if pixels.numel() == 0 or int(pixels.max()) <= INT32_MAX:
         return pixels.to(torch.int32)
     return pixels
+
+
+def aggregation_peak_bytes(num_gaussians: int, entries: int, hits_per_view: int) -> int:
+    """The modelled peak bytes of ``aggregate_hits``: docs/METHOD.md's ``24 E + 44 N + 40 h`` (stored hits and CSR
+    arrays per entry, per-Gaussian arrays, one view's temporaries per hit) plus one int32 per Gaussian."""
+    return 24 * entries + 44 * num_gaussians + 40 * hits_per_view + 4 * num_gaussians

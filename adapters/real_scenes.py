@@ -1,4 +1,5 @@
-"""Real-image scenes of ``shared/data/real`` prepared as folders with the layout of a synthetic scene.
+"""Real-image scenes of the shared data (``<data>/real``) prepared as folders with the layout of a synthetic scene,
+and the reading of such folders (prepared or synthetic) for the benchmarks.
 
 Layout (as ``synthetic_io.write_scene`` writes; written atomically)::
 
@@ -14,7 +15,8 @@ Scenes:
   (leave-one-out); points3D = the ground-truth points seen by two or more training photos.
 - ``snowmiku``: 97 distorted 640x480 photos; poses from ``cameras.json`` (Inria format), the SIMPLE_RADIAL
   camera from ``distorted_sparse_0/cameras.bin`` scaled to 640x480; every 8th photo by sorted name is a query;
-  points3D triangulated from the training photos at their poses (``baselines.build_sfm_map``).
+  points3D triangulated from the training photos at their poses by the caller's ``triangulate`` (the benchmarks
+  pass ``pipelines.sfm_map.build_sfm_map``).
 - ``snowmiku_colmap``: the same photos undistorted (PINHOLE) with the ground-truth model and a photometrically
   fitted 3DGS (``gaussians_fit.ply``, fitted on the non-held-out photos); the same every-8th queries.
 For ``lund_door`` and ``snowmiku`` the Gaussians come from the points (``gaussians_from_points3d``) after
@@ -25,23 +27,32 @@ occlude whole views): they are NOT photometrically trained, and ``scene.json`` s
 from __future__ import annotations
 
 import json
-import struct
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 import torch
-from gsff_plugin.adapters.atomic import atomic_folder
-from gsff_plugin.adapters.colmap import pose_matrix, read_reconstruction
-from gsff_plugin.adapters.hloc_io import read_query_list, read_results, write_query_list, write_results
-from gsff_plugin.adapters.ply import write_ply
-from gsff_plugin.adapters.points_init import gaussians_from_points3d
 
 from gsff_plugin import logger
 from gsff_plugin.build.select import knn_distances
 from gsff_plugin.errors import InputFileError, NameMismatchError
+from gsff_plugin.views import View
+
+from .atomic import atomic_folder
+from .colmap import (
+    load_views,
+    pinhole_and_distortion,
+    pose_matrix,
+    read_cameras,
+    read_reconstruction,
+    write_colmap_model,
+)
+from .hloc_io import read_query_list, read_results, write_query_list, write_results
+from .ply import write_ply
+from .points_init import gaussians_from_points3d
 
 QUERY_EVERY = 8
 """Every 8th photo by sorted name is held out (Inria 3DGS's ``llffhold``: indices 0, 8, 16, ...)."""
@@ -90,6 +101,17 @@ class SceneFiles:
     def gt_poses(self) -> dict[str, np.ndarray]:
         return read_results(self.queries_gt)
 
+    def info(self) -> dict:
+        """The folder's description: ``scene.json`` (prepared here) or ``synthetic.json`` (``write_scene``); both
+        name the training views under ``train``."""
+        path = self.root / SCENE_FILE
+        return json.loads((path if path.is_file() else self.root / "synthetic.json").read_text(encoding="utf-8"))
+
+    def query_kinds(self) -> dict[str, str]:
+        """A synthetic scene's query name -> "between" | "away" | "close" (empty for a real scene)."""
+        path = self.root / "synthetic.json"
+        return json.loads(path.read_text(encoding="utf-8"))["queries"] if path.is_file() else {}
+
 
 def read_scene(root: str | Path) -> SceneFiles:
     """The scene in ``root``: one prepared here (``scene.json``) or written by ``synthetic_io.write_scene``."""
@@ -135,45 +157,15 @@ def poses_from_inria_cameras(path: str | Path, extension: str = ".jpg") -> dict[
     return poses
 
 
-def read_cameras_bin(path: str | Path) -> dict[int, pycolmap.Camera]:
-    """Cameras of a COLMAP ``cameras.bin`` read on its own (pycolmap reads a whole model only)."""
-    path = Path(path)
-    data = path.read_bytes()
-    cameras, offset = {}, 8
-    try:
-        (count,) = struct.unpack_from("<Q", data, 0)
-        for _ in range(count):
-            camera_id, model_id, width, height = struct.unpack_from("<iiQQ", data, offset)
-            offset += 24
-            model = pycolmap.CameraModelId(model_id).name
-            num = len(pycolmap.Camera.create_from_model_name(0, model, 1.0, 1, 1).params)
-            params = struct.unpack_from(f"<{num}d", data, offset)
-            offset += 8 * num
-            cameras[camera_id] = pycolmap.Camera(
-                model=model, width=width, height=height, params=list(params), camera_id=camera_id
-            )
-    except (struct.error, ValueError) as error:
-        raise InputFileError(f"{path}: not a COLMAP cameras.bin ({error})") from error
-    return cameras
-
-
 def write_model(
     out_dir: Path, camera: pycolmap.Camera, poses: dict[str, np.ndarray], xyz: np.ndarray, rgb: np.ndarray
 ) -> None:
-    """A binary COLMAP model: one camera, the images (sorted by name, ids from 1) at their world-to-camera
-    ``poses``, points3D ``xyz (N,3)`` / ``rgb (N,3) uint8`` without tracks."""
-    reconstruction = pycolmap.Reconstruction()
-    camera = pycolmap.Camera(camera.todict())
-    camera.camera_id = 1
-    reconstruction.add_camera_with_trivial_rig(camera)
-    for image_id, name in enumerate(sorted(poses), start=1):
-        reconstruction.add_image_with_trivial_frame(
-            pycolmap.Image(name=name, camera_id=1, image_id=image_id), pycolmap.Rigid3d(poses[name][:3, :4])
-        )
-    for point, colour in zip(np.asarray(xyz, np.float64), np.asarray(rgb, np.uint8), strict=True):
-        reconstruction.add_point3D(point, pycolmap.Track(), colour)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    reconstruction.write(str(out_dir))
+    """A binary COLMAP model (``colmap.write_colmap_model``): ``camera`` for every image, the images (sorted by
+    name, ids from 1) at their world-to-camera 4x4 ``poses``, points3D ``xyz (N,3)`` / ``rgb (N,3) uint8``
+    without tracks."""
+    K, _ = pinhole_and_distortion(camera)
+    views = [View(name, Path(name), K, poses[name], camera.width, camera.height) for name in sorted(poses)]
+    write_colmap_model(out_dir, views, xyz, rgb, camera=camera)
 
 
 def drop_isolated_points(
@@ -262,27 +254,19 @@ def prepare_lund_door(
 
 def snowmiku_camera(data_dir: str | Path) -> pycolmap.Camera:
     """The SIMPLE_RADIAL camera of the 640x480 snowmiku photos (``distorted_sparse_0/cameras.bin`` rescaled)."""
-    cameras = read_cameras_bin(_require(Path(data_dir) / "distorted_sparse_0" / "cameras.bin", "the camera"))
+    cameras = read_cameras(_require(Path(data_dir) / "distorted_sparse_0" / "cameras.bin", "the camera"))
     camera = pycolmap.Camera(next(iter(cameras.values())).todict())
     camera.rescale(640, 480)
     return camera
 
 
 def prepare_snowmiku(
-    out_dir: str | Path, data_dir: str | Path, extractor: str = "aliked-n16",
-    device: str = "cpu", max_size: int = 640, map_every: int = 1, overwrite: bool = False,
+    out_dir: str | Path, data_dir: str | Path, triangulate: Callable[[list[View]], tuple[np.ndarray, np.ndarray]],
+    max_size: int = 640, map_every: int = 1, overwrite: bool = False,
 ) -> SceneFiles:
-    """The distorted snowmiku photos with poses from ``cameras.json``; points3D triangulated from the training
-    photos (keypoints of ``extractor``, matched over pose-chosen pairs, COLMAP's triangulator at the poses).
+    """The distorted snowmiku photos with poses from ``cameras.json``; points3D = ``triangulate(views)``:
+    ``(xyz (N,3), rgb (N,3) uint8)`` from the training views (undistorted at ``max_size``, at their poses).
     ``map_every``: only every ``map_every``-th training photo (sorted) goes into the model (lighter maps)."""
-    import tempfile
-
-    from gsff_plugin.adapters.colmap import load_views
-    from gsff_plugin.adapters.images import load_image
-
-    from gsff_plugin.features import get_extractor
-    from gsff_plugin.pipelines.sfm_map import build_sfm_map
-
     data_dir = Path(data_dir)
     images_dir = _require(data_dir / "input_640x480", "the 640x480 photos")
     poses = poses_from_inria_cameras(_require(data_dir / "cameras.json", "cameras.json"))
@@ -293,16 +277,16 @@ def prepare_snowmiku(
     train, queries = held_out(poses)
     train = train[::map_every]
     with tempfile.TemporaryDirectory(prefix="gsff-snowmiku-") as tmp:
-        write_model(Path(tmp), camera, {n: poses[n] for n in train}, np.empty((0, 3)), np.empty((0, 3)))
-        views = load_views(tmp, images_dir, max_size=max_size)
-    sfm = build_sfm_map(views, lambda v: load_image(v).to(device), get_extractor(extractor, device), max_size)
+        write_model(Path(tmp) / "model", camera, {n: poses[n] for n in train}, np.empty((0, 3)), np.empty((0, 3)))
+        views = load_views(Path(tmp) / "model", images_dir, max_size=max_size)
+    xyz, rgb = triangulate(views)
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
         _write_scene(
             tmp, "snowmiku", data_dir, images_dir, camera, {n: poses[n] for n in train},
-            {n: poses[n] for n in queries}, sfm.xyz, sfm.rgb, NOT_TRAINED, False,
+            {n: poses[n] for n in queries}, xyz, rgb, NOT_TRAINED, False,
         )
     logger.info("snowmiku: %d training photos, %d queries, %d triangulated points -> %s",
-                len(train), len(queries), len(sfm), out_dir)
+                len(train), len(queries), len(xyz), out_dir)
     return read_scene(out_dir)
 
 

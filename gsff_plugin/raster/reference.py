@@ -1,10 +1,11 @@
-"""Slow, obviously-correct float64 reference of the Inria 3DGS rasterizer, for the raster tests.
+"""Slow, obviously-correct float64 reference of the Inria 3DGS rasterizer: the oracle of the raster tests and of
+``benchmarks/raster.py``.
 
-Written from the Inria semantics, not from gsff_plugin.raster: one Gaussian at a time with explicit 3x3 / 2x2
-matrices for the projection, then a sequential front-to-back loop over the depth-sorted Gaussians in which
-every pixel of the image is updated at once (per pixel this is exactly the plain per-pixel loop). Equal
-weights are exactly equal here (the 0.99 clamp gives the same float64 value), and ``np.argmax`` on the flat
-row-major image returns the smallest pixel index among them.
+Written from the Inria semantics, not from the rest of ``gsff_plugin.raster`` (it imports none of it): one Gaussian
+at a time with explicit 3x3 / 2x2 matrices for the projection, then a sequential front-to-back loop over the
+depth-sorted Gaussians in which every pixel of the image is updated at once (per pixel this is exactly the plain
+per-pixel loop). Equal weights are exactly equal here (the 0.99 clamp gives the same float64 value), and
+``np.argmax`` on the flat row-major image returns the smallest pixel index among them.
 """
 
 from __future__ import annotations
