@@ -21,22 +21,24 @@ of real scenes are in the units of their COLMAP model ("cm" = 0.01 units). Query
 per query and shared by the rows (same extractor, same image); every row's ms per query is that extraction
 plus its own matching and PnP.
 
-    python benchmarks/accuracy.py --quick          # the quick suite
-    python benchmarks/accuracy.py                  # the full suite
-    python benchmarks/accuracy.py --sweep [--quick]  # map-capacity, tau and beta sweep on one synthetic scene
+    python -m benchmarks.accuracy --quick          # the quick suite
+    python -m benchmarks.accuracy                  # the full suite
+    python -m benchmarks.accuracy --sweep [--quick]  # map-capacity, tau and beta sweep on one synthetic scene
+    python -m benchmarks.accuracy --smoke          # the smallest setting: one tiny synthetic scene
+
+Rows that ask for the point refinement (``split-refine``) are skipped, with a line saying so, when the extractor
+has no dense descriptors (ALIKED).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import logging
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: no thread policy here (docs/RASTER.md)
@@ -44,15 +46,19 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads: no th
 import numpy as np
 from gsff_plugin.adapters import load_image, load_views, read_image
 from gsff_plugin.adapters.atomic import atomic_write_text
-from gsff_plugin.eval.metrics import PoseErrors, Threshold, compute_errors, recall, summarize
-from real_scenes import (
-    SceneFiles,
-    prepare_lund_door,
-    prepare_snowmiku,
-    prepare_snowmiku_colmap,
-    read_scene,
-)
+from gsff_plugin.adapters.real_scenes import SceneFiles
+from gsff_plugin.eval.metrics import Threshold, compute_errors, recall_by_group, summarize
+from gsff_plugin.eval.plots import plot_error_against_size
 
+from benchmarks.common import (
+    SceneSpec,
+    SharedDetections,
+    add_data_argument,
+    markdown_row,
+    markdown_table,
+    prepare,
+    synthetic,
+)
 from gsff_plugin import logger
 from gsff_plugin.config import BuildConfig, LocalizerConfig
 from gsff_plugin.features import PRECISIONS, Extractor, get_extractor
@@ -75,28 +81,6 @@ FIVE_CM_FIVE_DEG = Threshold(0.05, 5.0)
 DEFAULT_WORK = Path(tempfile.gettempdir()) / "gsff-accuracy"
 
 
-@dataclass(frozen=True)
-class SceneSpec:
-    """One scene of a suite. ``kind``: synthetic | lund_door | snowmiku | snowmiku_colmap.
-
-    Synthetic: ``preset``, ``seed`` and ``overrides`` of ``make_scene`` (num_train, num_query, num_gaussians,
-    size). lund_door: the leave-one-out ``folds`` (indices of the held-out photo). snowmiku*: ``map_every``
-    (every n-th training photo goes into the map).
-    """
-
-    name: str
-    kind: str
-    preset: str = ""
-    seed: int = 0
-    overrides: dict = field(default_factory=dict)
-    folds: tuple[int, ...] = ()
-    map_every: int = 1
-
-
-def synthetic(preset: str, seed: int, **overrides) -> SceneSpec:
-    return SceneSpec(f"synthetic-{preset}-{seed}", "synthetic", preset, seed, overrides)
-
-
 QUICK_SIZE = dict(num_train=12, num_query=8, num_gaussians=80_000, size=(480, 360))
 FULL_SIZE = dict(num_train=20, num_query=12, num_gaussians=200_000, size=(480, 360))
 SUITES = {
@@ -114,56 +98,11 @@ SUITES = {
         SceneSpec("snowmiku_colmap", "snowmiku_colmap", map_every=2),
     ],
     "snowmiku84": [SceneSpec("snowmiku_colmap-all", "snowmiku_colmap", map_every=1)],
+    "smoke": [synthetic("tiny", 0, num_train=8, num_query=2, num_gaussians=12_000)],
 }
 """``snowmiku84``: the fitted snowmiku 3DGS mapped from all 84 training photos (run with ``--rows split
-split-refine sfm``)."""
-
-
-def source_digest(*modules) -> str:
-    """8 hex digits of the source files of ``modules`` (packages: every .py file in them): a scene cached under
-    an older version of the code that makes it is not reused."""
-    digest = hashlib.sha1()
-    for module in modules:
-        path = Path(module.__file__)
-        files = sorted(path.parent.glob("*.py")) if path.name == "__init__.py" else [path]
-        for file in files:
-            digest.update(file.read_bytes())
-    return digest.hexdigest()[:8]
-
-
-def prepare(spec: SceneSpec, work: Path, extractor: str, data: Path) -> list[SceneFiles]:
-    """The scene folder(s) of ``spec`` in ``work`` (made once per version of the code that makes them, then
-    reused): one per lund_door fold. ``data``: the shared data folder (real scenes in ``data/real``)."""
-    import real_scenes
-
-    import gsff_plugin.synthetic as synthetic_package
-
-    if spec.kind == "synthetic":
-        root = work / "scenes" / source_digest(synthetic_package)
-        key = "".join(f"-{k}{v[0]}x{v[1]}" if k == "size" else f"-{k}{v}" for k, v in sorted(spec.overrides.items()))
-        folder = root / f"{spec.name}{key}"
-        if not folder.is_dir():
-            from gsff_plugin.adapters.synthetic_io import write_scene
-
-            from gsff_plugin.synthetic import make_scene
-
-            write_scene(make_scene(spec.preset, seed=spec.seed, **spec.overrides), folder)
-        return [read_scene(folder)]
-    root = work / "scenes" / source_digest(real_scenes)
-    if spec.kind == "lund_door":
-        folders = [root / f"lund_door-fold{fold}" for fold in spec.folds]
-        return [read_scene(f) if f.is_dir() else prepare_lund_door(f, fold, data / "real" / "lund_door")
-                for f, fold in zip(folders, spec.folds, strict=True)]
-    if spec.kind == "snowmiku":
-        folder = root / f"snowmiku-every{spec.map_every}-{extractor}"
-        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku(folder, data / "real" / "snowmiku",
-                                                                            extractor=extractor,
-                                                                            map_every=spec.map_every)]
-    if spec.kind == "snowmiku_colmap":
-        folder = root / f"snowmiku_colmap-every{spec.map_every}"
-        return [read_scene(folder) if folder.is_dir() else prepare_snowmiku_colmap(
-            folder, data / "real" / "snowmiku_colmap", map_every=spec.map_every)]
-    raise ValueError(f"unknown scene kind {spec.kind!r}")
+split-refine sfm``). ``smoke``: the tiny synthetic room only (8 training views, 2 queries at 320x240, 12k
+Gaussians), every row: the code paths in well under a minute, no shared data."""
 
 
 def row_config(row: str, features: str, **overrides) -> BuildConfig:
@@ -198,37 +137,6 @@ def build_row(row: str, scene: SceneFiles, config: BuildConfig | None, extractor
     gsff_map = build_sfm_map(views, lambda v: load_image(v).to(device), extractor, BuildConfig().max_size,
                              SfMConfig())
     return gsff_map, time.perf_counter() - start
-
-
-class SharedDetections:
-    """While active (``with``), ``extractor.detect`` is memoised by image content, across every ``with`` block of
-    this object (one object per scene: the rows share the query keypoints); ``seconds`` keeps each first call's
-    time."""
-
-    def __init__(self, extractor) -> None:
-        self.extractor = extractor
-        self.cache: dict = {}
-        self.seconds: dict = {}
-        self.last_key = None
-
-    def __enter__(self) -> SharedDetections:
-        original = self.extractor.detect
-
-        def detect(image, num_keypoints=2048, with_dense=False):
-            digest = hashlib.sha1(image.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
-            key = (digest, tuple(image.shape), int(num_keypoints), bool(with_dense))
-            if key not in self.cache:
-                start = time.perf_counter()
-                self.cache[key] = original(image, num_keypoints=num_keypoints, with_dense=with_dense)
-                self.seconds[key] = time.perf_counter() - start
-            self.last_key = key
-            return self.cache[key]
-
-        self.extractor.detect = detect
-        return self
-
-    def __exit__(self, *exc) -> None:
-        del self.extractor.detect
 
 
 def localize_scene(gsff_map: GSFFMap, scene: SceneFiles, config: LocalizerConfig, shared: SharedDetections,
@@ -271,7 +179,7 @@ def run_row(row, scenes, config, localizer, work, device, shared: SharedDetectio
         del gsff_map
     errors = compute_errors(gt, estimates)
     summary = summarize(errors)
-    kinds = {name: kind for scene in scenes for name, kind in query_kinds(scene).items()}
+    kinds = {name: kind for scene in scenes for name, kind in scene.query_kinds().items()}
     return {
         "row": row, "median_t_cm": summary["median_t_cm"], "median_r_deg": summary["median_r_deg"],
         "recall": {key: summary["recall"][key] for key in RECALLS},
@@ -284,46 +192,26 @@ def run_row(row, scenes, config, localizer, work, device, shared: SharedDetectio
         "config": dataclasses.asdict(config) if config is not None else dataclasses.asdict(SfMConfig()),
         "keypoint_database_mb": float(np.mean(database)) if database else None,
         "queries": {n: [float(t), float(r)] for n, t, r in zip(errors.names, errors.t_err, errors.r_err, strict=True)},
-        "recall_5cm5deg_by_kind": recall_by_kind(errors, kinds),
+        "recall_5cm5deg_by_kind": recall_by_group(errors, kinds, FIVE_CM_FIVE_DEG),
         "build_stats": stages,
     }
 
 
-def query_kinds(scene: SceneFiles) -> dict[str, str]:
-    """A synthetic scene's query name -> "between" | "away" | "close" (empty for real scenes)."""
-    info = scene.root / "synthetic.json"
-    return json.loads(info.read_text(encoding="utf-8"))["queries"] if info.is_file() else {}
-
-
-def recall_by_kind(errors: PoseErrors, kinds: dict[str, str]) -> dict[str, float]:
-    """``eval.metrics.recall`` at 5cm/5deg of each kind's queries."""
-    by_kind = {}
-    for kind in sorted(set(kinds.values())):
-        mask = np.array([kinds.get(name) == kind for name in errors.names])
-        subset = dataclasses.replace(errors, names=[n for n, m in zip(errors.names, mask, strict=True) if m],
-                                     t_err=errors.t_err[mask], r_err=errors.r_err[mask],
-                                     localized=errors.localized[mask])
-        by_kind[kind] = recall(subset, [FIVE_CM_FIVE_DEG])[FIVE_CM_FIVE_DEG.key]
-    return by_kind
-
-
-HEADER = ("| method | median cm / deg | 1cm/1deg | 5cm/5deg | 25cm/2deg | points | MB | mapping s | ms/query "
-          "| many-to-one | inliers |\n|---|---|---|---|---|---|---|---|---|---|---|")
+COLUMNS = ("method", "median cm / deg", "1cm/1deg", "5cm/5deg", "25cm/2deg", "points", "MB", "mapping s",
+           "ms/query", "many-to-one", "inliers")
+HEADER = markdown_table(COLUMNS, [])
 
 
 def table_row(label: str, entry: dict) -> str:
-    median = f"{entry['median_t_cm']:.2f} / {entry['median_r_deg']:.3f}"
-    recalls = " | ".join(f"{100 * entry['recall'][key]:.1f}" for key in RECALLS)
-    return (f"| {label} | {median} | {recalls} | {entry['map_points']:.0f} | {entry['map_mb']:.2f} | "
-            f"{entry['mapping_s']:.1f} | {entry['ms_per_query']:.0f} | {entry['many_to_one']:.0f} | "
-            f"{entry['inliers']:.0f} |")
+    return markdown_row([label, f"{entry['median_t_cm']:.2f} / {entry['median_r_deg']:.3f}",
+                         *(f"{100 * entry['recall'][key]:.1f}" for key in RECALLS), f"{entry['map_points']:.0f}",
+                         f"{entry['map_mb']:.2f}", f"{entry['mapping_s']:.1f}", f"{entry['ms_per_query']:.0f}",
+                         f"{entry['many_to_one']:.0f}", f"{entry['inliers']:.0f}"])
 
 
 def scene_section(name: str, scenes: list[SceneFiles], entries: list[dict]) -> str:
     first = scenes[0]
-    info = json.loads((first.root / ("scene.json" if (first.root / "scene.json").is_file() else "synthetic.json"))
-                      .read_text(encoding="utf-8"))
-    train = len(info["train"])
+    train = len(first.info()["train"])
     queries = sum(len(s.query_list()) for s in scenes)
     folds = f", {len(scenes)} leave-one-out folds pooled" if len(scenes) > 1 else ""
     units = "metres" if name.startswith("synthetic") else "COLMAP model units"
@@ -433,42 +321,21 @@ def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfi
         lines.append(f"| {series} | {LABELS[row]} | {setting} | {e['median_t_cm']:.2f} / {e['median_r_deg']:.3f} | "
                      f"{100 * e['recall']['5cm5deg']:.1f} | {e['map_points']:.0f} | {e['map_mb']:.2f} | "
                      f"{e['mapping_s']:.1f} |")
-    plot_capacity([(row, e) for series, row, _, e in rows if series == "capacity"], Path(args.out).with_suffix(".png"))
+    plot_error_against_size({LABELS[row]: [(e["map_mb"], e["median_t_cm"], e["median_r_deg"]) for series, r, _, e
+                                           in rows if series == "capacity" and r == row] for row in ("split", "plug")},
+                            Path(args.out).with_suffix(".png"))
     lines += ["", f"Plot: {Path(args.out).with_suffix('.png').name} (median error against map size)."]
     return "\n".join(lines)
-
-
-def plot_capacity(points: list[tuple[str, dict]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axes = plt.subplots(1, 2, figsize=(9, 3.6))
-    for row in ("split", "plug"):
-        entries = sorted((e for r, e in points if r == row), key=lambda e: e["map_mb"])
-        sizes = [e["map_mb"] for e in entries]
-        axes[0].plot(sizes, [e["median_t_cm"] for e in entries], "o-", label=LABELS[row])
-        axes[1].plot(sizes, [e["median_r_deg"] for e in entries], "o-", label=LABELS[row])
-    for axis, unit in zip(axes, ("median translation error (cm)", "median rotation error (deg)"), strict=True):
-        axis.set_xlabel("map size (MB)")
-        axis.set_ylabel(unit)
-        axis.grid(alpha=0.3)
-    axes[0].legend()
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="the quick suite (same as --suite quick)")
+    parser.add_argument("--smoke", action="store_true", help="the smallest setting (same as --suite smoke)")
     parser.add_argument("--suite", choices=sorted(SUITES), default="full")
     parser.add_argument("--sweep", action="store_true", help="the capacity / tau / beta sweep instead of the suite")
     parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="scene cache and map folders")
-    parser.add_argument("--data", type=Path, default=Path(os.environ.get("GSFF_DATA", "../shared/data")),
-                        help="the shared data folder, real scenes in its real/ (default: $GSFF_DATA, else "
-                             "../shared/data from the current folder, the project root)")
+    add_data_argument(parser)
     parser.add_argument("--out", default=None, help="markdown output (default: <work>/accuracy[-quick|-sweep].md)")
     parser.add_argument("--features", default="aliked-t16", help="one extractor for every row and query")
     parser.add_argument("--device", default="cpu")
@@ -483,7 +350,7 @@ def main() -> None:
                              "project's default; tables before December 2026 are float32)")
     args = parser.parse_args()
     logger.setLevel(logging.WARNING)
-    suite = "quick" if args.quick else args.suite
+    suite = "quick" if args.quick else "smoke" if args.smoke else args.suite
     args.out = args.out or str(args.work / f"accuracy-{suite}{'-sweep' if args.sweep else ''}.md")
     localizer = LocalizerConfig.preset(args.localizer, precision=args.precision)
     start = time.perf_counter()
@@ -503,6 +370,10 @@ def main() -> None:
             shared = SharedDetections(get_extractor(args.features, args.device, args.precision))
             results[spec.name] = []
             for row in args.rows:
+                if row == "split-refine" and not shared.extractor.has_dense_descriptors:
+                    print(f"{spec.name:>22} {LABELS[row]:>22}: skipped ({args.features} has no dense "
+                          "descriptors)", flush=True)
+                    continue
                 split = [e for e in results[spec.name] if e["row"] == "split"]
                 overrides = {"sample_at": args.sample_at, "precision": args.precision}
                 if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent

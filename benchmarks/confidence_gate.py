@@ -14,9 +14,14 @@ and the gate of ``LocalizerConfig`` (``--gate FIELD=VALUE`` to try others) is sc
 queries it accepts, among those whose pose is right (within 25 cm / 2 deg, in the scene's units);
 false-positive rate = foreign images it accepts, among those that got a pose.
 
-    nice -n 10 python benchmarks/confidence_gate.py                  # everything (maps built on the first run)
-    nice -n 10 python benchmarks/confidence_gate.py --maps snowmiku  # one map's pairs (runs can go in parallel)
-    nice -n 10 python benchmarks/confidence_gate.py --rescore --gate min_inliers=80   # another gate, same runs
+    nice -n 10 python -m benchmarks.confidence_gate                  # everything (maps built on the first run)
+    nice -n 10 python -m benchmarks.confidence_gate --maps snowmiku  # one map's pairs (runs can go in parallel)
+    nice -n 10 python -m benchmarks.confidence_gate --rescore --gate min_inliers=80   # another gate, same runs
+    python -m benchmarks.confidence_gate --smoke --work DIR          # the smallest setting (no shared data)
+
+``--smoke``: the tiny synthetic room (6 training views, 2 queries at 160x120, 9000 Gaussians) in place of the
+demo scene, its two wrong maps, and only the generated foreign images (noise, grey): the code paths, not the
+gate's numbers.
 """
 
 from __future__ import annotations
@@ -24,7 +29,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -32,12 +36,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import torch
-from accuracy import SceneSpec, SharedDetections, prepare, synthetic
 from gsff_plugin.adapters import read_image
+from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.line_log import LineLog
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
+from benchmarks.common import SceneSpec, SharedDetections, add_data_argument, prepare, synthetic
 from gsff_plugin import logger
 from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
@@ -51,6 +56,7 @@ SCENES = {
     "demo": synthetic("demo", 0),
 }
 """``demo``: the scene of ``gsff demo`` (4 queries)."""
+SMOKE_SCENES = {"demo": synthetic("tiny", 0, num_train=6, num_query=2, size=(160, 120), num_gaussians=9000)}
 CROSS = 4
 """At most this many queries of each scene (every third, from the first) are tried against the other's map."""
 WRONG_MAPS = ("wrong-images", "tiny-map")
@@ -59,10 +65,11 @@ RIGHT = (0.25, 2.0)
 """A true query's pose counts as right within 25 cm and 2 deg (0.25 units of a real scene's model)."""
 
 
-def prepare_maps(work: Path, device: str, only: set[str], data: Path) -> tuple[dict, dict]:
-    """``(scenes, maps)``: the scene folders by name and the maps (the scenes', ``wrong-images``, ``tiny-map``;
-    those in ``only``, plus demo's for the wrong maps)."""
-    scenes = {name: prepare(spec, work, DEFAULT_EXTRACTOR, data)[0] for name, spec in SCENES.items()}
+def prepare_maps(work: Path, device: str, only: set[str], data: Path,
+                 specs: dict[str, SceneSpec]) -> tuple[dict, dict]:
+    """``(scenes, maps)``: the scene folders of ``specs`` by name and the maps (the scenes', ``wrong-images``,
+    ``tiny-map``; those in ``only``, plus demo's for the wrong maps)."""
+    scenes = {name: prepare(spec, work, DEFAULT_EXTRACTOR, data)[0] for name, spec in specs.items()}
     maps = {}
     for name, scene in scenes.items():
         if name not in only and not (name == "demo" and only & set(WRONG_MAPS)):
@@ -90,17 +97,20 @@ def pinhole(width: int, height: int, focal: float) -> pycolmap.Camera:
                            params=[focal, focal, width / 2, height / 2])
 
 
-def foreign_images(data: Path) -> dict[str, list[tuple[str, torch.Tensor, pycolmap.Camera]]]:
-    """Images of no mapped scene by source: ``(name, (3,H,W) image, camera)``; ``data``: the shared data folder."""
-    lund = data / "real" / "lund_door"
-    camera = pycolmap.Reconstruction(lund / "colmap_ground_truth").cameras[1]
-    photos = sorted((lund / "images").glob("*.JPG"))[::4]
-    sources = {"lund_door": [(p.name, read_image(p), camera) for p in photos]}
-    sacre = []
-    for path in sorted((data / "real" / "sacre_coeur" / "mapping").glob("*.jpg"))[::3]:
-        image = read_image(path)
-        sacre.append((path.name, image, pinhole(image.shape[2], image.shape[1], 1.2 * max(image.shape[1:]))))
-    sources["sacre_coeur"] = sacre
+def foreign_images(data: Path | None) -> dict[str, list[tuple[str, torch.Tensor, pycolmap.Camera]]]:
+    """Images of no mapped scene by source: ``(name, (3,H,W) image, camera)``; ``data``: the shared data folder
+    (None: only the generated ones, noise and grey)."""
+    sources = {}
+    if data is not None:
+        lund = data / "real" / "lund_door"
+        camera = read_reconstruction(lund / "colmap_ground_truth").cameras[1]
+        photos = sorted((lund / "images").glob("*.JPG"))[::4]
+        sources["lund_door"] = [(p.name, read_image(p), camera) for p in photos]
+        sacre = []
+        for path in sorted((data / "real" / "sacre_coeur" / "mapping").glob("*.jpg"))[::3]:
+            image = read_image(path)
+            sacre.append((path.name, image, pinhole(image.shape[2], image.shape[1], 1.2 * max(image.shape[1:]))))
+        sources["sacre_coeur"] = sacre
     generator = torch.Generator().manual_seed(0)
     sources["noise"] = [(f"noise{i}", torch.rand(3, 480, 640, generator=generator), pinhole(640, 480, 520.0))
                         for i in range(2)]
@@ -113,7 +123,7 @@ def true_queries(scene) -> list[tuple[str, torch.Tensor, pycolmap.Camera]]:
 
 
 def measure(scenes: dict, maps: dict, config: LocalizerConfig, device: str, records_path: Path,
-            data: Path) -> list[dict]:
+            data: Path | None) -> list[dict]:
     """One record per (map, image): the source, whether it is a true query, the localizer's numbers (gate off)
     and, for true queries, the pose errors (m or model units, deg; inf / 180 without a pose). Each record is
     appended to ``records_path`` (JSON lines) as it is made."""
@@ -232,8 +242,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="scene cache and map folders")
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--data", type=Path, default=Path(os.environ.get("GSFF_DATA", "../shared/data")),
-                        help="the shared data folder (default: $GSFF_DATA, else ../shared/data)")
+    add_data_argument(parser)
+    parser.add_argument("--smoke", action="store_true",
+                        help="the smallest setting: the tiny room for the demo scene, no shared data")
     parser.add_argument("--prepare-only", action="store_true", help="build the maps and stop")
     parser.add_argument("--maps", nargs="+", choices=[*SCENES, *WRONG_MAPS], default=[*SCENES, *WRONG_MAPS],
                         help="only the pairs of these maps (runs in parallel write their own records files)")
@@ -244,18 +255,20 @@ def main() -> None:
     args = parser.parse_args()
     gate = dataclasses.replace(LocalizerConfig(), **{k: type(getattr(LocalizerConfig(), k))(v) for k, v in
                                                      (item.split("=") for item in args.gate)})
-    suffix = "" if set(args.maps) == {*SCENES, *WRONG_MAPS} else "-" + "-".join(args.maps)
+    specs = SMOKE_SCENES if args.smoke else SCENES
+    maps_asked = [name for name in args.maps if name in specs or name in WRONG_MAPS]
+    suffix = "" if set(maps_asked) == {*specs, *WRONG_MAPS} else "-" + "-".join(maps_asked)
     records_path = args.work / f"records{suffix}.jsonl"
     if not args.rescore:
         start = time.perf_counter()
-        scenes, maps = prepare_maps(args.work, args.device, set(args.maps), args.data)
+        scenes, maps = prepare_maps(args.work, args.device, set(maps_asked), args.data, specs)
         logger.info("maps ready in %.0f s: %s", time.perf_counter() - start,
                     ", ".join(f"{name} {len(m)} points" for name, m in maps.items()))
         if args.prepare_only:
             return
         start = time.perf_counter()
         records = measure(scenes, maps, dataclasses.replace(gate, confidence_gate=False), args.device,
-                          records_path, args.data)
+                          records_path, None if args.smoke else args.data)
         logger.info("%d localizations in %.0f s", len(records), time.perf_counter() - start)
     records = read_records(args.work)
     print(distributions(records))

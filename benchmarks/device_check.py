@@ -1,13 +1,13 @@
 """The device check: GPU tests and the CUDA benchmarks in one run, one markdown table (docs/GPU.md).
 
 Usage: benchmarks/device_check.sh [--write-docs]  (it picks or installs the Python environment, then runs this)
-       python benchmarks/device_check.py [--write-docs] [--docs PATH] [--cpu] [--budget-s 590]
+       python -m benchmarks.device_check [--write-docs] [--docs PATH] [--cpu] [--budget-s 590]
 
 With a CUDA GPU: ``pytest -m gpu``; the rasterizer (torch and Triton backends, 1M and 3M Gaussians, 640x480 and
-1024x768); the whole build of ``gsff synth --preset outdoor --num-gaussians 1000000`` with its stage timings
-beside the paper's Table A1, then end-to-end localization of its queries; matching + PnP per query on random
-maps and feature extraction (benchmarks/localize.py). Without one (or with ``--cpu`` / GSFF_DEVICE_CHECK_CPU=1)
-it says so and runs the CPU half: the same code paths at tiny sizes, so that CI keeps them working.
+1024x768); the whole build of ``gsff synth --preset outdoor --num-gaussians 1000000`` with its stage timings beside
+the paper's Table A1, then end-to-end localization of its queries; matching + PnP per query on random maps and
+feature extraction (``python -m benchmarks.localize``). Without one (or with ``--cpu`` / GSFF_DEVICE_CHECK_CPU=1) it
+says so and runs the CPU half: the same code paths at tiny sizes, so that CI keeps them working.
 
 Every part runs in its own process under a time limit taken from the whole run's budget (``--budget-s``,
 counted from GSFF_DEVICE_CHECK_START, the shell script's start, in Unix seconds); a part that fails or runs
@@ -30,9 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import redirect_stdout
 from dataclasses import dataclass
-from io import StringIO
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,12 +100,13 @@ def target_row(part: str, measure: str, measured: str, value: float, limit: floa
 
 
 def part_raster(sizes: Sizes, device_name: str) -> None:
-    """Seconds and peak memory per view of ``view_max_weights`` on benchmarks/raster.py's room scene."""
+    """Seconds and peak memory per view of ``view_max_weights`` on the room scene (``synthetic.room``)."""
     import torch
-    from raster import surface_scene, time_view, view
 
+    from benchmarks.common import time_view
     from gsff_plugin.raster import view_max_weights
     from gsff_plugin.raster.weights import DEFAULT_BUDGET
+    from gsff_plugin.synthetic.room import room_view, surface_scene
 
     device = torch.device(device_name)
     backends = ["torch", "triton"] if device.type == "cuda" else ["torch"]
@@ -119,7 +118,7 @@ def part_raster(sizes: Sizes, device_name: str) -> None:
             width, height = (int(v) for v in resolution.split("x"))
             for backend in backends:
                 # warm-up (Triton compiles here), then the median over the views
-                view_max_weights(gaussians, *view(99, width, height), width, height, backend=backend)
+                view_max_weights(gaussians, *room_view(99, width, height), width, height, backend=backend)
                 seconds, _, peak, hits = time_view(gaussians, width, height, backend, DEFAULT_BUDGET, 0.1,
                                                    sizes.raster_views, device)
                 measure = f"{backend}, {num / 1e6:g}M Gaussians, {resolution}, per view"
@@ -181,29 +180,23 @@ def part_build(sizes: Sizes, device_name: str, work: Path) -> None:
 
 
 def part_localize(sizes: Sizes, device_name: str) -> None:
-    """benchmarks/localize.py's matching + PnP on random maps and its feature extraction, as table rows."""
-    import numpy as np
-    import torch
-    from localize import bench_extraction, bench_size
-
-    device = torch.device(device_name)
-    args = argparse.Namespace(keypoints=2048, queries=sizes.localize_queries)
-    for size in sizes.localize_sizes:
-        printed = StringIO()
-        with redirect_stdout(printed):
-            bench_size(size, args, device, np.random.default_rng(0))
-        cells = [cell.strip() for cell in printed.getvalue().strip().split("|")[1:-1]]
-        row("localize", f"random map of {size:,} points, {args.keypoints} keypoints: match / PnP / total",
-            f"{cells[3]} / {cells[4]} / {cells[5]} ms, median (min)")
-    for name in sizes.extractors:
-        printed = StringIO()
-        with redirect_stdout(printed):
-            bench_extraction([name], device, 3)
-        row("localize", f"{name} extraction, 640x480", printed.getvalue().split(": ", 1)[-1].strip())
+    """``python -m benchmarks.localize``'s matching + PnP on random maps and its feature extraction, as rows."""
+    command = [sys.executable, "-m", "benchmarks.localize", "--device", device_name, "--queries",
+               str(sizes.localize_queries), "--sizes", *map(str, sizes.localize_sizes), "--extractors",
+               *sizes.extractors, "--repeats", "3"]
+    printed = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    keypoints = re.search(r"(\d+) query keypoints", printed).group(1)
+    for line in printed.splitlines():
+        cells = [cell.strip() for cell in line.strip().split("|")[1:-1]]
+        if cells and re.fullmatch(r"[\d,]+", cells[0]):
+            row("localize", f"random map of {cells[0]} points, {keypoints} keypoints: match / PnP / total",
+                f"{cells[3]} / {cells[4]} / {cells[5]} ms, median (min)")
+        elif line.startswith("feature extraction"):
+            name = line.split()[2]
+            row("localize", f"{name} extraction, 640x480", line.split(": ", 1)[-1].strip())
 
 
 def run_child(part: str, sizes_name: str, device_name: str, work: str) -> None:
-    sys.path.insert(0, str(ROOT / "benchmarks"))
     sizes = GPU_SIZES if sizes_name == "gpu" else CPU_SIZES
     if part == "raster":
         part_raster(sizes, device_name)
@@ -308,8 +301,8 @@ def parts(cuda: bool, python: str, work: Path) -> list[Part]:
     sizes, device = ("gpu", "cuda") if cuda else ("cpu", "cpu")
 
     def child(name: str, max_s: float, min_s: float) -> Part:
-        return Part(name, [python, __file__, "--part", name, "--sizes", sizes, "--device", device, "--work",
-                           str(work / name)], max_s, min_s)
+        return Part(name, [python, "-m", "benchmarks.device_check", "--part", name, "--sizes", sizes, "--device",
+                           device, "--work", str(work / name)], max_s, min_s)
 
     if not cuda:
         return [child("raster", 120, 20), child("build", 180, 30), child("localize", 120, 20)]  # a busy CI machine

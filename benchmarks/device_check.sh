@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The device check in one command (docs/GPU.md): pick or install the Python environment, then run
-# benchmarks/device_check.py (GPU tests, CUDA benchmarks, one markdown table; the CPU half where no GPU is found).
+# python -m benchmarks.device_check (GPU tests, CUDA benchmarks, one markdown table; the CPU half where no GPU is found).
 #
 #   benchmarks/device_check.sh [--write-docs]      (GSFF_DEVICE_CHECK_WRITE_DOCS=1 does the same as --write-docs)
 #
@@ -48,4 +48,4 @@ else
 fi
 
 export GSFF_DEVICE_CHECK_INSTALL="$note"
-exec "$python" benchmarks/device_check.py "$@"
+exec "$python" -m benchmarks.device_check "$@"

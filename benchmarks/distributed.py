@@ -7,9 +7,13 @@ Then, for 64..4096 views of synthetic hits (chunks of 32 views), the seconds of 
 ``merge_descriptor_sums`` over all chunks (what the driver, or the reduce tasks, do). Report ``uptime``'s load
 average with the numbers.
 
-    python benchmarks/distributed.py                          # the outdoor preset (400k Gaussians, 100 views)
-    python benchmarks/distributed.py --gaussians 1000000      # a 1M scene
-    python benchmarks/distributed.py --gaussians 50000 --views 16 --size 320 180   # a loaded 2-core machine
+    python -m benchmarks.distributed                          # the outdoor preset (400k Gaussians, 100 views)
+    python -m benchmarks.distributed --gaussians 1000000      # a 1M scene
+    python -m benchmarks.distributed --gaussians 50000 --views 16 --size 320 180   # a loaded 2-core machine
+    python -m benchmarks.distributed --smoke                  # the smallest setting (needs ray)
+
+``--smoke``: the tiny room (``--preset tiny``) with 9000 Gaussians, 6 views at 160x120, 1 worker; the reduce at
+64 views of 10k Gaussians.
 """
 
 from __future__ import annotations
@@ -75,7 +79,7 @@ def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int,
     from gsff_plugin.build.aggregate import aggregate_hits, merge_weight_sets
     from gsff_plugin.build.register import DescriptorSums, merge_descriptor_sums
     from gsff_plugin.executors import tree_reduce, view_chunks
-    from gsff_plugin.raster import ViewHits
+    from gsff_plugin.synthetic.hits import random_view_hits
 
     generator = torch.Generator().manual_seed(0)
     print(f"\n{num_gaussians} Gaussians, {hits_per_view} hits per view, chunks of 32 views, D = {dim}\n")
@@ -85,12 +89,7 @@ def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int,
         chunks = view_chunks(num_views, slots=1, chunk_views=32)
         sets, sums = [], []
         for chunk in chunks:
-            hits = []
-            for view_id in chunk:
-                ids = torch.randperm(num_gaussians, generator=generator)[:hits_per_view].sort().values
-                weights = 0.1 + 0.9 * torch.rand(hits_per_view, generator=generator)
-                hits.append((view_id, ViewHits(ids, weights, torch.randint(0, 640 * 480, (hits_per_view,)))))
-            part = aggregate_hits(num_gaussians, hits)
+            part = aggregate_hits(num_gaussians, random_view_hits(num_gaussians, chunk, hits_per_view, generator))
             sets.append(part)
             rows = (part.counts > 0).nonzero().squeeze(1)
             sums.append(DescriptorSums(rows=rows, sums=torch.rand(len(rows), dim, generator=generator)))
@@ -106,7 +105,8 @@ def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int,
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--gaussians", type=int, help="Gaussians of the outdoor scene (default: the preset's 1M)")
+    parser.add_argument("--preset", default="outdoor", help="the synthetic scene's preset (gsff synth --preset)")
+    parser.add_argument("--gaussians", type=int, help="Gaussians of the scene (default: the preset's)")
     parser.add_argument("--views", type=int, help="training views (default: the preset's)")
     parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the preset's)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
@@ -116,7 +116,11 @@ def main() -> None:
     parser.add_argument("--work", type=Path, help="folder for the scene and maps (default: a temporary one)")
     parser.add_argument("--reduce-only", action="store_true", help="only the reduce timings (no scene, no builds)")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)  # one build in this process (0: no Ray)
+    parser.add_argument("--smoke", action="store_true", help="the smallest setting (see above)")
     args = parser.parse_args()
+    if args.smoke:
+        args.preset, args.gaussians, args.views, args.size, args.workers = "tiny", 9000, 6, (160, 120), [1]
+        args.reduce_views, args.reduce_gaussians = [64], 10_000
     if args.one is not None:
         build_run(args.work / "scene", args.work, args.one, args.method)
         return
@@ -131,20 +135,20 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="gsff-distributed-"))
     scene_dir = work / "scene"
     if not (scene_dir / "gaussians.ply").exists():
-        scene = make_scene("outdoor", seed=0, num_train=args.views, num_query=1, size=args.size,
+        scene = make_scene(args.preset, seed=0, num_train=args.views, num_query=1, size=args.size,
                            num_gaussians=args.gaussians)
         write_scene(scene, scene_dir, overwrite=True)
     from gsff_plugin.adapters import load_views
 
     num_views = len(load_views(scene_dir / "sparse", scene_dir / "images"))
-    print(f"outdoor scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
+    print(f"{args.preset} scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
           f"{os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs\n")
     print("| run | wall s | driver peak MB | worker peak MB | largest point (units) / track (px) difference "
           "from the single process | load average |")
     print("|---|---|---|---|---|---|", flush=True)
     for workers in [0, *args.workers]:
-        subprocess.run([sys.executable, __file__, "--one", str(workers), "--work", str(work), "--method",
-                        args.method], check=True)
+        subprocess.run([sys.executable, "-m", "benchmarks.distributed", "--one", str(workers), "--work", str(work),
+                        "--method", args.method], check=True)
     reduce_times(args.reduce_views, args.reduce_gaussians, hits_per_view=args.reduce_gaussians // 10)
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 

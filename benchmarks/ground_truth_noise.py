@@ -9,8 +9,11 @@ B share (the same hard query misleading both) counts as the ground truth's: on a
 ground truth two DISK localizations gave it 2 cm (docs/RESULTS.md). Distances are printed in cm (0.01 model
 units, the unit of docs/RESULTS.md).
 
-    python benchmarks/ground_truth_noise.py --gt ../shared/data/real/snowmiku_colmap/sparse \\
+    python -m benchmarks.ground_truth_noise --gt ../shared/data/real/snowmiku_colmap/sparse \\
         --a split=RESULTS_A.txt --b sfm=RESULTS_B.txt [--exclude NAME] [--min-wins 9]
+
+Its smallest setting is its inputs' size with ``--trials 1000`` (``tests/test_benchmarks.py`` makes the three
+files).
 """
 
 from __future__ import annotations

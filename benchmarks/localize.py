@@ -8,8 +8,12 @@ LO-RANSAC + refinement with the localizer's defaults (12 px, 1000..100000 trials
 Wall times are median (min) over the queries; "total CPU ms" is the process CPU time of matching + PnP (all
 threads): with ``--threads 1`` on a CPU shared with other work it is the cost without the waiting.
 
-    python benchmarks/localize.py [--sizes 10000 100000 1000000] [--queries 5] [--device cpu|cuda|both]
-        [--threads N] [--extractors aliked-n16 disk]
+    python -m benchmarks.localize [--sizes 10000 100000 1000000] [--queries 5] [--device cpu|cuda|both]
+        [--threads N] [--extractors aliked-n16 disk] [--data DIR]
+    python -m benchmarks.localize --smoke    # the smallest setting: one 10k map, 2 queries, DISK once
+
+The extraction times a real 640x480 photo of the shared data (``--data``) when it is there, else a smooth
+random image of that size.
 """
 
 from __future__ import annotations
@@ -25,11 +29,13 @@ import pycolmap
 import torch
 from gsff_plugin.adapters.pose import estimate_pose
 
+from benchmarks.common import add_data_argument, markdown_table, ms, timed
 from gsff_plugin.features import get_extractor
 from gsff_plugin.query.match import match_descriptors, prepare_map
 
 WIDTH, HEIGHT, FOCAL = 640, 480, 500.0
-PHOTO = Path(__file__).resolve().parents[2] / "shared/data/real/snowmiku_colmap/images/20240212_003919.jpg"
+PHOTO = Path("real/snowmiku_colmap/images/20240212_003919.jpg")
+"""The photo the extraction is timed on, in the shared data folder."""
 
 
 def random_map(size: int, dim: int, rng: np.random.Generator) -> tuple[np.ndarray, torch.Tensor]:
@@ -71,15 +77,6 @@ def synthetic_query(xyz, descriptors, num_keypoints, rng):
     return points, query, num_outliers / num_keypoints
 
 
-def median_ms(times: list[float]) -> float:
-    return 1e3 * statistics.median(times)
-
-
-def ms(times: list[float]) -> str:
-    """ "median (min)" in milliseconds: on a shared CPU the minimum is the cost without contention."""
-    return f"{median_ms(times):7.1f} ({1e3 * min(times):6.1f})"
-
-
 def bench_size(size, args, device, rng):
     xyz, descriptors = random_map(size, 128, rng)
     camera = pycolmap.Camera(model="SIMPLE_PINHOLE", width=WIDTH, height=HEIGHT, params=[FOCAL, WIDTH / 2, HEIGHT / 2])
@@ -109,40 +106,29 @@ def bench_size(size, args, device, rng):
     totals = [match + pnp for match, pnp in zip(match_times, pnp_times, strict=True)]
     print(
         f"| {size:>9,} | {device.type:>4} | {prepare_ms:10.1f} | {ms(match_times)} | {ms(pnp_times)} | "
-        f"{ms(totals)} | {median_ms(cpu_times):7.1f} | {100 * min(shares):2.0f}-{100 * max(shares):2.0f} % | "
+        f"{ms(totals)} | {1e3 * statistics.median(cpu_times):7.1f} | "
+        f"{100 * min(shares):2.0f}-{100 * max(shares):2.0f} % | "
         f"{statistics.median(inliers):7.0f} |"
     )
 
 
-def load_photo() -> torch.Tensor:
-    """A real 640x480 photo when the shared data is there, else a smooth random image of that size."""
-    if PHOTO.is_file():
-        rgb = cv2.imread(str(PHOTO))[:, :, ::-1]
+def load_photo(data: Path) -> torch.Tensor:
+    """A real 640x480 photo when the shared data is in ``data``, else a smooth random image of that size."""
+    if (data / PHOTO).is_file():
+        rgb = cv2.imread(str(data / PHOTO))[:, :, ::-1]
         return torch.from_numpy(cv2.resize(rgb, (WIDTH, HEIGHT)).copy()).permute(2, 0, 1).float() / 255
     noise = torch.rand(1, 3, HEIGHT // 8, WIDTH // 8)
     return torch.nn.functional.interpolate(noise, size=(HEIGHT, WIDTH), mode="bilinear")[0]
 
 
-def timed(method, args, device, repeats) -> list[float]:
-    method(*args)  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        method(*args)
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    return times
-
-
-def bench_extraction(names, device, repeats):
+def bench_extraction(names, device, repeats, data: Path):
     """Query side (detect 2048 keypoints) and map side (describe 10,000 points) of one 640x480 image."""
-    image = load_photo().to(device)
+    image = load_photo(data).to(device)
     points = torch.from_numpy(np.random.default_rng(0).uniform([0, 0], [WIDTH, HEIGHT], (10_000, 2))).float()
     for name in names:
         extractor = get_extractor(name, device)
-        detect = timed(extractor.detect, (image, 2048), device, repeats)
-        describe = timed(extractor.describe, (image, points), device, repeats)
+        _, detect = timed(lambda e=extractor: e.detect(image, 2048), device, repeats, warmup=True)
+        _, describe = timed(lambda e=extractor: e.describe(image, points), device, repeats, warmup=True)
         print(
             f"feature extraction {name:>10} on {device.type}, 640x480: detect 2048 {ms(detect)} ms, "
             f"describe 10k points {ms(describe)} ms"
@@ -161,22 +147,24 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed extractions per extractor")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--smoke", action="store_true",
+                        help="the smallest setting: --sizes 10000 --queries 2 --extractors disk --repeats 1")
+    add_data_argument(parser)
     args = parser.parse_args()
+    if args.smoke:
+        args.sizes, args.queries, args.extractors, args.repeats = [10_000], 2, ["disk"], 1
     if args.threads:
         torch.set_num_threads(args.threads)
     devices = [torch.device("cpu"), torch.device("cuda")] if args.device == "both" else [torch.device(args.device)]
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, pycolmap {pycolmap.__version__}")
     print(f"{args.keypoints} query keypoints, 128-D descriptors, median of {args.queries} queries")
-    print(
-        "|  map size | dev  | prepare ms | match ms median (min) | PnP ms median (min) | total ms median (min) "
-        "| total CPU ms | outliers | inliers |"
-    )
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    print(markdown_table(["map size", "dev", "prepare ms", "match ms median (min)", "PnP ms median (min)",
+                          "total ms median (min)", "total CPU ms", "outliers", "inliers"], [], align="---:"))
     for device in devices:
         for size in args.sizes:
             bench_size(size, args, device, np.random.default_rng(args.seed))
     for device in devices:
-        bench_extraction(args.extractors, device, args.repeats)
+        bench_extraction(args.extractors, device, args.repeats, args.data)
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@ out of the 3DGS fit (every 8th by name), ``unmapped`` the training photos that n
 ``all`` both (55 for a map of every 2nd training photo). 13 queries are few: a median moves by a query's worth,
 so compare the paired numbers (wins, the median of the per-query log ratio) over as many queries as there are.
 
-    python benchmarks/paired_queries.py --queries all \\
+    python -m benchmarks.paired_queries --queries all \\
         --run f32=MAP_F32:precision=float32 --run bf16=MAP_BF16:precision=bfloat16 [--out paired.json]
+    python -m benchmarks.paired_queries --smoke --run a=MAP --run b=MAP:refine_iterations=0  # the first 2 held-out
 
 Errors are camera-centre distances in cm (0.01 model units) and rotation angles in degrees against the COLMAP
 model's poses; a failed query counts as an infinite error (it loses every pair). Times are per query, in ms.
@@ -25,9 +26,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 from gsff_plugin.adapters import read_image
+from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
 
+from benchmarks.common import add_data_argument
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.pipelines.localize import localize_image
@@ -122,15 +125,17 @@ def main() -> None:
     parser.add_argument("--run", action="append", required=True, type=parse_run,
                         help="LABEL=MAP[:field=value,...] (repeat; the first is the reference)")
     parser.add_argument("--queries", choices=("held", "unmapped", "all"), default="all")
-    parser.add_argument("--data", type=Path, default=Path(os.environ.get("GSFF_DATA", "../shared/data")),
-                        help="the shared data folder (default $GSFF_DATA or ../shared/data)")
+    add_data_argument(parser)
+    parser.add_argument("--smoke", action="store_true", help="the smallest setting: the first 2 held-out photos")
     parser.add_argument("--out", type=Path, help="write the per-query records here (JSON)")
     parser.add_argument("--threads", type=int, help="torch threads (default: the CLI's policy)")
     args = parser.parse_args()
     apply_thread_policy(args.threads)
     scene = args.data / "real" / "snowmiku_colmap"
-    model = pycolmap.Reconstruction(str(scene / "sparse"))
+    model = read_reconstruction(scene / "sparse")
     queries = query_names(sorted(image.name for image in model.images.values()), args.run, args.queries)
+    if args.smoke:
+        queries = query_names(sorted(image.name for image in model.images.values()), args.run, "held")[:2]
     records = localize_all(args.run, queries, model, scene / "images")
     if args.out:
         args.out.write_text(json.dumps(records, indent=1) + "\n")

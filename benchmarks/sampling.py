@@ -1,18 +1,19 @@
 """Time the anchor sampling (exact kNN groups + first-free-best greedy) on surface-like random centres.
 
-Usage: python benchmarks/sampling.py [--num 1000000] [--anchors 32768] [--k 32] [--device cpu] [--brute]
+Usage: python -m benchmarks.sampling [--num 1000000] [--anchors 32768] [--k 32] [--device cpu] [--brute] [--smoke]
 The centres lie on a noisy 20 m sphere (a 3DGS scene's surfaces); scores are uniform random. ``--brute`` also
 times the brute-force kNN (``torch.cdist`` + ``topk`` over every centre, in 64 MiB blocks) that the project's one
-kNN (``sampling.knn_indices``, Morton-pruned, exact) replaces, and checks that both find the same distances.
+kNN (``build.select.knn_indices``, Morton-pruned, exact) replaces, and checks that both find the same distances.
+``--smoke``: the smallest setting (20k centres, 1024 anchors, with ``--brute``).
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
+from benchmarks.common import timed
 from gsff_plugin.build.select import first_free_best, knn_indices
 
 
@@ -28,30 +29,24 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=32)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--brute", action="store_true", help="also time the brute-force kNN")
+    parser.add_argument("--smoke", action="store_true", help="the smallest setting: --num 20000 --anchors 1024 --brute")
     args = parser.parse_args()
+    if args.smoke:
+        args.num, args.anchors, args.brute = 20_000, 1024, True
     generator = torch.Generator().manual_seed(0)
     centers = surface_points(args.num, generator).to(args.device)
     scores = torch.rand(args.num, generator=generator).to(args.device)
     anchors = torch.randperm(args.num, generator=generator)[: args.anchors].to(args.device)
 
-    def timed(fn):
-        if args.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        result = fn()
-        if args.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        return result, time.perf_counter() - start
-
-    groups, knn_seconds = timed(lambda: knn_indices(centers[anchors], centers, args.k))
-    chosen, greedy_seconds = timed(lambda: first_free_best(groups, scores))
+    groups, (knn_seconds,) = timed(lambda: knn_indices(centers[anchors], centers, args.k), args.device)
+    chosen, (greedy_seconds,) = timed(lambda: first_free_best(groups, scores), args.device)
     print(
         f"{args.num:,} centres, {len(anchors):,} anchors, k = {args.k}, {args.device}, "
         f"{torch.get_num_threads()} threads: kNN {knn_seconds:.2f} s, greedy {greedy_seconds:.2f} s, "
         f"kept {int((chosen >= 0).sum()):,}"
     )
     if args.brute:
-        brute, brute_seconds = timed(lambda: brute_force_knn(centers[anchors], centers, args.k))
+        brute, (brute_seconds,) = timed(lambda: brute_force_knn(centers[anchors], centers, args.k), args.device)
         found = (centers[groups] - centers[anchors][:, None]).norm(dim=-1).sort(dim=1).values
         expected = (centers[brute] - centers[anchors][:, None]).norm(dim=-1).sort(dim=1).values
         print(f"brute-force kNN {brute_seconds:.2f} s ({brute_seconds / knn_seconds:.1f}x the pruned search); "

@@ -8,14 +8,15 @@ The map's ``build.json`` gives the build stages' seconds per training view (as t
 thread policy of the CLI (``gsff_plugin.cli.threads``) is applied first unless ``--threads`` is given. The load
 average is printed with each table: on a shared CPU compare the ratios, not the milliseconds.
 
-    python benchmarks/throughput.py --map MAP --scene SCENE [--presets default fast]
+    python -m benchmarks.throughput --map MAP --scene SCENE [--presets default fast]
         [--precisions float32 bfloat16] [--repeats 2] [--max-queries N] [--threads N]
-    python benchmarks/throughput.py --refine-points 1000000 [--repeats 2]
+    python -m benchmarks.throughput --refine-points 1000000 [--repeats 2]
+    python -m benchmarks.throughput --smoke    # the smallest setting: --refine-points 2000 --repeats 1
 
 ``--refine-points N`` times one refinement round (``refine_correspondences``) of N map points projecting into
 a 640x480 smooth random 128-D dense map, each point's descriptor that of a pixel within 1 px plus noise.
 
-SCENE is a scene folder prepared by benchmarks/accuracy.py (``queries_with_intrinsics.txt``,
+SCENE is a scene folder prepared by ``python -m benchmarks.accuracy`` (``queries_with_intrinsics.txt``,
 ``queries_gt.txt``, ``images/``), MAP a map built from it (``gsff build`` or accuracy.py's ``maps/``).
 """
 
@@ -32,8 +33,8 @@ import numpy as np
 import torch
 from gsff_plugin.adapters import read_image
 from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.real_scenes import read_scene
 from gsff_plugin.eval.metrics import compute_errors
-from real_scenes import read_scene
 
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import LocalizerConfig
@@ -126,7 +127,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--max-queries", type=int)
     parser.add_argument("--threads", type=int, help="torch threads (default: the CLI's policy)")
+    parser.add_argument("--smoke", action="store_true", help="the smallest setting: --refine-points 2000 --repeats 1")
     args = parser.parse_args()
+    if args.smoke:
+        args.refine_points, args.repeats = 2000, 1
     apply_thread_policy(args.threads)
     if args.refine_points:
         print(refine_timing(args.refine_points, args.repeats))
