@@ -77,6 +77,16 @@ def test_recall_is_strict_and_over_all_queries():
     assert values["500cm10deg"] == pytest.approx(4 / 5)
 
 
+def test_recall_by_group_counts_each_groups_queries_only():
+    errors = metrics.PoseErrors(
+        names=list("abcde"), t_err=np.array([0.01, 0.2, 0.03, 0.04, math.inf]),
+        r_err=np.array([1.0, 1.0, 6.0, 1.0, 180.0]), localized=np.array([True, True, True, True, False]), unmatched=[],
+    )
+    groups = {"a": "close", "b": "away", "c": "away", "d": "between", "e": "between", "x": "close"}  # x: no query
+    by_group = metrics.recall_by_group(errors, groups, metrics.Threshold(0.05, 5.0))
+    assert by_group == {"away": 0.0, "between": 0.5, "close": 1.0}
+
+
 def test_threshold_keys_and_parsing():
     assert [t.key for t in metrics.HLOC_THRESHOLDS] == [
         "1cm1deg", "2cm2deg", "3cm3deg", "5cm5deg", "25cm2deg", "50cm5deg", "500cm10deg",

@@ -3,6 +3,7 @@ own, hold-out, the prepared folders (lund_door, snowmiku_colmap), and points tri
 photos against the original SfM points."""
 
 import numpy as np
+import pycolmap
 import pytest
 import torch
 from gsff_plugin.adapters import load_gaussians, load_views, read_reconstruction
@@ -61,8 +62,6 @@ def test_cameras_bin_truncated_is_an_input_error(tmp_path):
 
 def test_cameras_read_on_their_own_keep_model_and_params(tmp_path):
     """A cameras.bin / cameras.txt without images beside it, written by pycolmap, reads back exactly."""
-    import pycolmap
-
     written = pycolmap.Reconstruction()
     camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=4032, height=3024, params=[3276.9, 2016, 1512, 0.032],
                              camera_id=7)
@@ -82,6 +81,32 @@ def test_cameras_read_on_their_own_keep_model_and_params(tmp_path):
         np.testing.assert_array_equal(read.params, [3276.9, 2016, 1512, 0.032])
     with pytest.raises(InputFileError, match="cameras.bin or cameras.txt"):
         read_cameras(tmp_path / "bin" / "images.bin")
+
+
+def test_write_model_keeps_the_camera_and_sorts_the_images(tmp_path):
+    """One distorted camera for every image, images by sorted name from id 1 at their poses, points without
+    tracks: read back through pycolmap as written."""
+    camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=640, height=480, params=[520.0, 320, 240, 0.03])
+    rng = np.random.default_rng(0)
+    poses = {}
+    for name in ("c.jpg", "a.jpg", "b.jpg"):
+        pose = np.eye(4)
+        rotation = np.linalg.qr(rng.standard_normal((3, 3)))[0]
+        pose[:3, :3] = rotation * np.sign(np.linalg.det(rotation))  # a proper rotation (det +1)
+        pose[:3, 3] = rng.uniform(-1, 1, 3)
+        poses[name] = pose
+    xyz, rgb = rng.uniform(-1, 1, (5, 3)), rng.integers(0, 255, (5, 3), dtype=np.uint8)
+    write_model(tmp_path / "model", camera, poses, xyz, rgb)
+    model = read_reconstruction(tmp_path / "model")
+    ((camera_id, read),) = model.cameras.items()
+    assert (camera_id, read.model_name, read.width, read.height) == (1, "SIMPLE_RADIAL", 640, 480)
+    np.testing.assert_array_equal(read.params, camera.params)
+    assert {image.image_id: image.name for image in model.images.values()} == {1: "a.jpg", 2: "b.jpg", 3: "c.jpg"}
+    for name, pose in model_poses(tmp_path / "model").items():
+        np.testing.assert_allclose(pose, poses[name], atol=1e-12)
+    points = [point for _, point in sorted(model.points3D.items())]
+    np.testing.assert_allclose([p.xyz for p in points], xyz, atol=1e-12)
+    np.testing.assert_array_equal([p.color for p in points], rgb)
 
 
 def test_drop_isolated_points_grid_with_outliers():
