@@ -2,8 +2,8 @@
 by what it printed (tables' headers and rows, numbers finite and in range, and where the script computes
 something with a known answer, that answer). ``python -m benchmarks`` lists them all.
 
-Scripts that need the shared data (``shared_data.DATA``) skip without it; ``device_check`` is run by
-tests/test_device_check.py.
+Scripts that need the shared data (``shared_data.DATA``) skip without it, the CUDA run without a GPU;
+``device_check`` is run by tests/test_device_check.py.
 """
 
 from __future__ import annotations
@@ -207,6 +207,15 @@ def test_raster():
     oracle = re.search(r"(\d+) hits, oracle (\d+), same Gaussians: (\w+), largest weight difference (\S+)", printed)
     assert oracle.group(1) == oracle.group(2) and int(oracle.group(1)) > 0 and oracle.group(3) == "yes"
     assert float(oracle.group(4)) < 1e-5
+
+
+@pytest.mark.gpu
+def test_raster_on_the_gpu(gpu_device):
+    """The CUDA path (torch, and Triton where installed): every backend's row has hits, the reference agrees."""
+    printed = run("raster", "--smoke", "--device", gpu_device.type)
+    rows = [line.split() for line in printed.splitlines() if line.split()[1:2] == ["320x240"]]
+    assert {row[0] for row in rows} >= {"torch"} and all(int(row[-1]) > 0 for row in rows)
+    assert "same Gaussians: yes" in printed
 
 
 def test_sampling():
