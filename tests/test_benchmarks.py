@@ -182,12 +182,12 @@ def test_localize():
 def test_paired_queries(tmp_path):
     from gsff_plugin.adapters.real_scenes import prepare_snowmiku_colmap
 
-    from gsff_plugin.config import BuildConfig
+    from gsff_plugin.config import BuildConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
 
     scene = prepare_snowmiku_colmap(tmp_path / "scene", SNOWMIKU_COLMAP, map_every=16)
-    build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, tmp_path / "map", device="cpu",
-              config=BuildConfig.preset("split", extractor="aliked-t16"))
+    build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, tmp_path / "map", run=RunSettings(device="cpu"),
+              config=BuildConfig.preset("split", register={"extractor": "aliked-t16"}))
     printed = run("paired_queries", "--smoke", "--data", DATA, "--run", f"a={tmp_path / 'map'}", "--run",
                   f"b={tmp_path / 'map'}:refine_iterations=0")
     _, rows = table(printed, "| run ")
