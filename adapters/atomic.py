@@ -6,6 +6,8 @@ nothing behind: the temporary is removed and an existing target is untouched. Te
 ``TEMPORARY_STEM_MAX`` bytes is cut and hashed there, so that any legal final name (255 bytes) has a legal
 temporary. A temporary folder holds an owner file (``OWNER_FILE``: host and process id) until it is renamed;
 ``sweep_temporaries`` removes the ones whose owner process has died on this host and reports the others.
+``scratch_folder`` is a working folder in ``TMPDIR`` with the same owner file, so that a later run removes the
+folders of killed runs.
 """
 
 from __future__ import annotations
@@ -17,8 +19,10 @@ import os
 import re
 import shutil
 import socket
+import tempfile
 import uuid
 from collections.abc import Iterator
+from glob import escape as glob_escape
 from pathlib import Path
 
 from .. import logger
@@ -100,6 +104,24 @@ def sweep_temporaries(path: str | Path) -> list[Path]:
             "if no other process is writing %s", len(new), path, ", ".join(str(p) for p in new), path.name,
         )
     return left
+
+
+@contextlib.contextmanager
+def scratch_folder(prefix: str) -> Iterator[Path]:
+    """A fresh folder ``TMPDIR/<prefix><random>`` holding ``OWNER_FILE``, removed on exit (an exception, Ctrl-C
+    or SIGTERM included). Before it is made, the folders of that prefix whose owner process has died on this host
+    (a run that was killed) are removed, each logged with its size. OSError when the folder cannot be made."""
+    for folder in sorted(Path(tempfile.gettempdir()).glob(f"{glob_escape(prefix)}*")):
+        if folder.is_dir() and not folder.is_symlink() and _owner_alive(folder) is False:
+            size = sum(entry.stat().st_size for entry in folder.rglob("*") if entry.is_file())
+            _remove(folder)
+            logger.info("removed %s (%.1f MB), left by a process that ended without removing it", folder,
+                        size / 2**20)
+    with tempfile.TemporaryDirectory(prefix=prefix) as name:
+        folder = Path(name)
+        owner = {"host": socket.gethostname(), "pid": os.getpid()}
+        (folder / OWNER_FILE).write_text(json.dumps(owner), encoding="utf-8")
+        yield folder
 
 
 def _remove(path: Path) -> None:

@@ -171,3 +171,42 @@ def test_a_folder_never_replaces_a_file(tmp_path):
         with atomic_folder(target, overwrite=True):
             entered = True
     assert not entered and target.read_text() == "user data"
+
+
+def test_a_scratch_folder_removes_those_of_killed_runs_and_itself(tmp_path, monkeypatch, caplog):
+    import json
+    import os
+    import socket
+    import tempfile
+
+    from gsff_plugin.adapters.atomic import OWNER_FILE, scratch_folder
+
+    from gsff_plugin import logger
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # TMPDIR for this test
+    host = socket.gethostname()
+    killed = tmp_path / "gsff-windows-killed"  # a run killed with its 3 MB of windows: removed and said
+    killed.mkdir()
+    (killed / "chunk-1.bin").write_bytes(b"\0" * 3 * 2**20)
+    (killed / OWNER_FILE).write_text(json.dumps({"host": host, "pid": _dead_pid()}))
+    running = tmp_path / "gsff-windows-running"  # another build of this host still at work: kept
+    running.mkdir()
+    (running / OWNER_FILE).write_text(json.dumps({"host": host, "pid": os.getppid()}))
+    unowned = tmp_path / "gsff-windows-unowned"  # no owner file (not ours to judge): kept
+    unowned.mkdir()
+    other = tmp_path / "other-killed"  # another prefix: kept
+    other.mkdir()
+    (other / OWNER_FILE).write_text(json.dumps({"host": host, "pid": _dead_pid()}))
+    logger.addHandler(caplog.handler)
+    try:
+        with pytest.raises(KeyboardInterrupt), scratch_folder("gsff-windows-") as folder:
+            assert folder.parent == tmp_path and folder.name.startswith("gsff-windows-")
+            assert json.loads((folder / OWNER_FILE).read_text()) == {"host": host, "pid": os.getpid()}
+            (folder / "chunk-1.bin").write_bytes(b"1")
+            raise KeyboardInterrupt  # Ctrl-C, or SIGTERM through gsff's handler
+    finally:
+        logger.removeHandler(caplog.handler)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gsff-windows-running", "gsff-windows-unowned",
+                                                          "other-killed"]
+    (message,) = [r.getMessage() for r in caplog.records if "removed" in r.getMessage()]
+    assert message == f"removed {killed} (3.0 MB), left by a process that ended without removing it"

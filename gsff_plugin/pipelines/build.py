@@ -16,7 +16,6 @@ import contextlib
 import dataclasses
 import hashlib
 import math
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 
 from .. import __version__, logger
 from ..adapters import AlignmentReport, check_alignment, load_gaussians, load_image, load_views, read_reconstruction
+from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, write_map
 from ..adapters.outputs import check_output
@@ -49,6 +49,8 @@ from .ray_backend import make_executor
 confs: dict[str, dict] = {name: preset.to_dict() for name, preset in PRESETS.items()}
 """The presets as plain nested dicts (``{"method": "split", "split": {"beta": 1.4}, "select": {...}, ...}``), by
 name: what ``main`` takes, as hloc's ``confs``; copy one and change a knob for another build."""
+WINDOWS_PREFIX = "gsff-windows-"
+"""Name prefix of the point refinement's temporary folders in ``TMPDIR``."""
 SMALL_MAP_SHARE = 0.05
 """A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why (the demo
 scene's counts are in docs/RESULTS.md)."""
@@ -159,21 +161,22 @@ def map_from_selection(
 
 @contextlib.contextmanager
 def window_scratch(wanted: bool) -> Iterator[Path | None]:
-    """A temporary folder (``tempfile``: ``TMPDIR``) for the point refinement's spilled window chunks, removed
-    on exit; None when not ``wanted`` or when none can be made (then further chunks cost passes, with a
-    warning)."""
+    """A temporary folder (``adapters.atomic.scratch_folder``: in ``TMPDIR``, marked with this process so that a
+    later build removes it if this one is killed) for the point refinement's spilled window chunks, removed on
+    exit; None when not ``wanted`` or when none can be made (then further chunks cost passes, with a warning)."""
     if not wanted:
         yield None
         return
+    stack = contextlib.ExitStack()
     try:
-        scratch = tempfile.TemporaryDirectory(prefix="gsff-windows-")
+        folder = stack.enter_context(scratch_folder(WINDOWS_PREFIX))
     except OSError as error:
         logger.warning("point refinement: no temporary folder for the descriptor windows (%s); window chunks "
                        "beyond refine_points.memory_mb will cost more passes over the views (set TMPDIR)", error)
         yield None
         return
-    with scratch as folder:
-        yield Path(folder)
+    with stack:
+        yield folder
 
 
 def build_map(
