@@ -67,6 +67,12 @@ def _check_writable(folder: Path, path: Path, option: str) -> None:
         ) from None
 
 
+def _resolved(path: Path) -> Path:
+    """``path`` absolute with its links and ``..`` resolved as far as they go (a symlink loop stays as it is,
+    where ``Path.resolve`` raises RuntimeError)."""
+    return Path(os.path.realpath(path))
+
+
 def _relation(output: Path, source: Path, folder: bool) -> str | None:
     """How ``output`` (resolved) stands to the input ``source`` (resolved), in words, when that is a refusal:
     "is" (also the same file by identity: a hard link), "holds", "would replace a file of" (an existing path
@@ -95,11 +101,11 @@ def check_outputs_apart(
     followed). ``folders``: the outputs are folders written whole (a map folder), which may not lie inside an input
     folder either; output files may, unless they would replace a file there.
     """
-    inputs = [(label, Path(value), Path(value).resolve()) for label, value in inputs if value is not None]
+    inputs = [(label, Path(value), _resolved(Path(value))) for label, value in inputs if value is not None]
     named: list[tuple[str, Path, Path]] = []
     for option, out in outputs:
         out = Path(out)
-        resolved = out.resolve()
+        resolved = _resolved(out)
         for other_option, other, other_resolved in named:
             if _relation(resolved, other_resolved, folders) == "is":
                 raise OutputPathError(f"{option} {out} is also {other_option} {other}; give the outputs different "

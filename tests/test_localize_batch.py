@@ -169,24 +169,27 @@ def write_truncated_jpeg(path):
 
 
 def test_every_dropped_query_has_a_warning_and_a_stats_line(tmp_path, map_dir, calls, caplog):
-    names = ["a.png", "missing.png", "empty.png", "cut.jpg", "folder.png", "e.png"]
-    queries, images = scene(tmp_path, names, missing=names[1:5])
+    names = ["a.png", "missing.png", "empty.png", "cut.jpg", "folder.png", "loop.png", "pipe.png", "e.png"]
+    queries, images = scene(tmp_path, names, missing=names[1:7])
     (images / "empty.png").write_bytes(b"")
     write_truncated_jpeg(images / "cut.jpg")
     (images / "folder.png").mkdir()
+    (images / "loop.png").symlink_to(images / "loop.png")  # a symlink loop: once a traceback before any query
+    os.mkfifo(images / "pipe.png")  # read, it would block the batch
     out = tmp_path / "results.txt"
     with captured(caplog):
         localize(map_dir, queries, images, out, run=CPU)
     logger.removeHandler(caplog.handler)
     assert_poses(out, ["a.png", "e.png"])
     reasons = {r["name"]: r["reason"] for r in stats_of(out) if not r["success"]}
-    assert list(reasons) == names[1:5]
+    assert list(reasons) == names[1:7]
     for name, words in [("missing.png", "no such file"), ("empty.png", "empty file"), ("cut.jpg", "truncated JPEG"),
-                        ("folder.png", "a folder, not an image")]:
+                        ("folder.png", "a folder, not an image"), ("loop.png", "a symbolic link loop"),
+                        ("pipe.png", "a named pipe, not an image")]:
         assert words in reasons[name] and str(images / name) in reasons[name]
         assert sum(f"query {name} not localized" in r.getMessage() for r in caplog.records) == 1
     summary = json.loads(stats_paths(out)[1].read_text())
-    assert summary["num_queries"] == 6 and summary["num_localized"] == len(read_results(out)) == 2
+    assert summary["num_queries"] == 8 and summary["num_localized"] == len(read_results(out)) == 2
 
 
 def test_wrong_images_folder_is_one_error_before_any_work(tmp_path, map_dir, calls):
