@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from collections import Counter
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -108,10 +109,19 @@ def views_from_reconstruction(
     names: Iterable[str] | None = None,
 ) -> list[View]:
     """Views of the registered images (all, or those in ``names``), sorted by name; image files not checked.
+    NameMismatchError when two registered images have one name.
 
     ``K`` is the (undistorted) pinhole camera scaled to the working size (longest edge ``max_size``).
     """
-    images = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    registered = [image for image in reconstruction.images.values() if image.has_pose]
+    names_seen = Counter(image.name for image in registered)
+    repeated = sorted(name for name, count in names_seen.items() if count > 1)
+    if repeated:
+        raise NameMismatchError(
+            f"{len(repeated)} image names stand more than once among the registered images of the COLMAP model, "
+            f"e.g. {repeated[:5]}: each image file has one pose; remove the duplicates (a merged model?)"
+        )
+    images = {image.name: image for image in registered}
     skipped = reconstruction.num_images() - len(images)
     if skipped:
         logger.info("%d images of the COLMAP model have no pose and are skipped", skipped)

@@ -319,3 +319,18 @@ def test_binary_model_record_counts_match_pycolmap():
     reconstruction = pycolmap.Reconstruction(str(SNOWMIKU_COLMAP / "sparse"))
     counts = [check_binary_file(SNOWMIKU_COLMAP / "sparse" / f) for f in ("cameras.bin", "images.bin", "points3D.bin")]
     assert counts == [reconstruction.num_cameras(), reconstruction.num_images(), reconstruction.num_points3D()]
+
+
+def test_two_registered_images_of_one_name_are_named_as_duplicates(tmp_path):
+    # before: "1 images of the COLMAP model have no pose and are skipped", and a map of the other views
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    pose = np.eye(4)
+    views = [View(name=name, image_path=tmp_path / name, K=K, cam_from_world=pose, width=64, height=48)
+             for name in ("a.png", "a.png", "c.png")]
+    write_colmap_model(tmp_path / "model", views)
+    with pytest.raises(NameMismatchError, match=r"1 image names stand more than once among the registered images "
+                                                r"of the COLMAP model, e\.g\. \['a\.png'\]"):
+        views_from_reconstruction(read_reconstruction(tmp_path / "model"), tmp_path)
+    write_colmap_model(tmp_path / "model", views[1:], overwrite=True)
+    assert [v.name for v in views_from_reconstruction(read_reconstruction(tmp_path / "model"), tmp_path)] == [
+        "a.png", "c.png"]

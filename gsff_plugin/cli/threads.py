@@ -1,8 +1,8 @@
 """Torch's thread count on a CPU that other processes share.
 
 torch runs one OpenMP thread per core and every parallel operation waits for the slowest of them; when another
-process holds a core, the thread on that core gets a fraction of it and the whole operation waits (measured: a
-query 25 times slower with two threads beside one busy core). ``apply_thread_policy`` gives torch as many
+process holds a core, the thread on that core gets a fraction of it and the whole operation waits
+(docs/THROUGHPUT.md, "Thread policy", has the numbers). ``apply_thread_policy`` gives torch as many
 threads as there are cores that other processes leave free among the ones this process may use: measured from
 ``/proc/stat`` over ``SAMPLE_SECONDS`` when a command starts, then again at the steps of its loops over views
 and queries (``progress.on_step``), at most every ``RESAMPLE_SECONDS``, so that a process starting or ending
