@@ -30,6 +30,11 @@ MIN_POINT_SHARE = 0.75
 """Below it the Gaussians are likely in another frame (docs/METHOD.md, "The frame check")."""
 MIN_VISIBLE_SHARE = 0.4
 """Below it the Gaussians are likely in another frame (docs/METHOD.md, "The frame check")."""
+MIN_GAUSSIANS = 100
+"""Fewer Gaussians than this are named as too few when the frame check fails (a trained 3DGS has thousands)."""
+MAX_FOCAL_EDGES = 100.0
+"""A focal length over this many times the image's longest edge (a field of view under about 0.6 deg) is named
+as wrong intrinsics when the frame check fails."""
 
 
 @dataclass(frozen=True)
@@ -150,3 +155,19 @@ def check_alignment(
             report.summary(),
         )
     return report
+
+
+def misalignment_cause(num_gaussians: int, views: list[View]) -> str | None:
+    """What makes a failed frame check likelier than another frame, in words, or None: fewer than
+    ``MIN_GAUSSIANS`` Gaussians, or a view whose focal length is over ``MAX_FOCAL_EDGES`` image edges."""
+    if num_gaussians < MIN_GAUSSIANS:
+        return (f"the 3DGS holds only {num_gaussians} Gaussians (a trained one has thousands or more): is it the "
+                "model trained on these images?")
+    for view in views:
+        focal = float(max(view.K[0][0], view.K[1][1]))
+        edge = max(view.width, view.height)
+        if focal > MAX_FOCAL_EDGES * edge:
+            degrees = np.degrees(2 * np.arctan(edge / (2 * focal)))
+            return (f"the camera of {view.name} has a focal length of {focal:.4g} px for a {view.width}x"
+                    f"{view.height} image (a {degrees:.2g} deg field of view): check the COLMAP cameras' intrinsics")
+    return None

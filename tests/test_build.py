@@ -296,8 +296,17 @@ def test_images_are_decoded_at_their_cameras_size_before_any_work(scene_copy, no
         _build(no_work, scene_copy, scene_copy.parent / "map")
 
 
-@pytest.mark.parametrize("change", ["scale 10", "scale 1.3", "shift 0.3", "focal 1e9"])
-def test_misaligned_gaussians_stop_the_build_unless_allowed(scene_copy, no_work, change):
+FRAMES = "different coordinate frames.*--allow-misaligned"
+
+
+@pytest.mark.parametrize("change, message", [
+    ("scale 10", FRAMES), ("scale 1.3", FRAMES), ("shift 0.3", FRAMES),
+    ("focal 1e9", r"do not fit: the camera of .* has a focal length of 1e\+09 px for a 640x480 image \(a 3.7e-05 deg "
+                  r"field of view\): check the COLMAP cameras' intrinsics"),
+    ("10 Gaussians", r"do not fit: the 3DGS holds only 10 Gaussians \(a trained one has thousands or more\)"),
+])
+def test_misaligned_gaussians_stop_the_build_unless_allowed(scene_copy, no_work, change, message):
+    # each named as what it is: another frame, absurd intrinsics, a 3DGS far too small
     import pycolmap
     from gsff_plugin.adapters import load_gaussians, similarity_transform, write_ply
 
@@ -308,10 +317,13 @@ def test_misaligned_gaussians_stop_the_build_unless_allowed(scene_copy, no_work,
         rec.write(scene_copy / "sparse")
     else:
         gaussians = load_gaussians(scene_copy / "gaussians.ply")
-        scale, shift = (float(change.split()[1]), 0.0) if change.startswith("scale") else (1.0, 0.3)
         (scene_copy / "gaussians.ply").unlink()
-        write_ply(scene_copy / "gaussians.ply", similarity_transform(gaussians, scale, np.eye(3), [shift, 0, 0]))
-    with pytest.raises(FrameMismatchError, match="different coordinate frames.*--allow-misaligned"):
+        if change == "10 Gaussians":
+            write_ply(scene_copy / "gaussians.ply", gaussians[:10])
+        else:
+            scale, shift = (float(change.split()[1]), 0.0) if change.startswith("scale") else (1.0, 0.3)
+            write_ply(scene_copy / "gaussians.ply", similarity_transform(gaussians, scale, np.eye(3), [shift, 0, 0]))
+    with pytest.raises(FrameMismatchError, match=message):
         _build(no_work, scene_copy, scene_copy.parent / "map")
     with pytest.raises(AssertionError, match="heavy work"):  # allowed: the build goes on
         _build(no_work, scene_copy, scene_copy.parent / "map", allow_misaligned=True)

@@ -25,6 +25,7 @@ import torch
 
 from .. import __version__, logger
 from ..adapters import AlignmentReport, check_alignment, load_gaussians, load_image, load_views, read_reconstruction
+from ..adapters.alignment import misalignment_cause
 from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, write_map
@@ -305,6 +306,9 @@ def check_inputs(
     alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None,
                                 warn=config.allow_misaligned)
     if alignment.likely_misaligned and not config.allow_misaligned:
+        cause = misalignment_cause(len(gaussians), views)
+        if cause is not None:
+            raise FrameMismatchError(f"{gaussians_path} and the COLMAP model {colmap_dir} do not fit: {cause}")
         raise FrameMismatchError(
             f"{gaussians_path} and the COLMAP model {colmap_dir} look like different coordinate frames: "
             f"{alignment.summary()}. Train the 3DGS on this COLMAP model (for a nerfstudio export pass its "
