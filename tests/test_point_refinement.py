@@ -10,6 +10,7 @@ import pickle
 import shutil
 import tempfile
 import types
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -443,3 +444,28 @@ def test_the_default_refines_with_dense_extractors_only_and_build_json_says_what
         recorded = read_map(out).config
         assert recorded["refine_points"]["enabled"] is expected, recorded
         assert ("point_refinement" in read_map(out).stats) is expected
+
+
+def test_a_temporary_folder_without_room_is_said_with_the_passes_it_costs(scene, tmp_path, monkeypatch, caplog):
+    # before: a full TMPDIR silently turned the spill into one pass of the extractor per further chunk
+    import gsff_plugin.build.window_cache as window_cache
+    from gsff_plugin import logger
+
+    views, surface = scene
+    selection = make_selection(views, surface, torch.full((len(surface),), 0.1), [list(range(6))] * len(surface))
+    settings = RefinePointsSettings(radius=10, memory_mb=1)
+    free = (window_cache.SPILL_MARGIN_MB + 1) * 2**20  # room for one further chunk of about 0.98 MB
+    monkeypatch.setattr(window_cache.shutil, "disk_usage", lambda path: SimpleNamespace(free=free))
+    logger.addHandler(caplog.handler)
+    try:
+        caches = caches_of(selection, views, settings, spill_dir=tmp_path)
+        spilled = [cache.spill is not None for cache in caches]
+        assert len(caches) == 8 and spilled == [False, True] + [False] * 6
+        (warning,) = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+        assert warning.startswith(f"point refinement: 6 of the 8 window chunks do not fit in {tmp_path} "
+                                  f"({window_cache.SPILL_MARGIN_MB + 1} MB free, {window_cache.SPILL_MARGIN_MB} MB")
+        caplog.clear()
+        caches_of(selection, views, RefinePointsSettings(radius=10, memory_mb=1, spill_mb=0), spill_dir=tmp_path)
+        assert not [r for r in caplog.records if r.levelname == "WARNING"]  # asked for: no warning
+    finally:
+        logger.removeHandler(caplog.handler)

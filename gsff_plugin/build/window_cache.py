@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import logger
 from ..errors import ExtractorError
 from ..progress import progress
 from ..query.refine import window_corners
@@ -269,17 +270,25 @@ def make_caches(
     """One (unfilled, unallocated) cache of ``dim``-dimensional windows of radius ``radius`` per chunk of the
     valid searched pairs (``searched_pairs`` with ``views_per_point`` views a point), each within ``memory_mb``
     (one empty cache where no pair is valid). With ``spill_dir`` the caches after the first spill to files there,
-    in order, while they fit in ``spill_mb`` and leave ``SPILL_MARGIN_MB`` of its disk free."""
+    in order, while they fit in ``spill_mb`` and leave ``SPILL_MARGIN_MB`` of its disk free; when the disk is what
+    stops them, a warning says how many chunks that leaves to cost a pass of the extractor each."""
     pairs = searched_pairs(weight_sets, means, views, views_per_point, radius)
     bounds = chunk_bounds(pairs, WindowCache.pair_bytes(radius, dim), memory_mb) or [(0, 0)]
     caches = [WindowCache(pairs[a:b], views, radius, dim) for a, b in bounds]
     if spill_dir is not None:
-        room = min(spill_mb, shutil.disk_usage(spill_dir).free // 2**20 - SPILL_MARGIN_MB) * 2**20
+        free_mb = shutil.disk_usage(spill_dir).free // 2**20
+        room = min(spill_mb, free_mb - SPILL_MARGIN_MB) * 2**20
         for index, cache in enumerate(caches[1:], start=1):
             room -= cache.size_bytes()
             if room < 0:
                 break
             cache.spill = Path(spill_dir) / f"windows-{index}.f16"
+        passes = sum(cache.spill is None for cache in caches[1:])
+        if passes and free_mb - SPILL_MARGIN_MB < spill_mb:  # the disk, not the setting, is the limit
+            logger.warning(
+                "point refinement: %d of the %d window chunks do not fit in %s (%d MB free, %d MB of them kept "
+                "free): each costs one more pass of the extractor over its views; give TMPDIR a disk with room, or "
+                "raise refine_points.memory_mb", passes, len(caches), spill_dir, free_mb, SPILL_MARGIN_MB)
     return caches
 
 
