@@ -61,6 +61,10 @@ def raising(error: BaseException):
         (InputFileError("x.txt: bad line; fix it"), 2, "x.txt: bad line; fix it"),
         (PermissionError(13, "Permission denied", "out/report.json"), 2, "Permission denied: 'out/report.json'"),
         (KeyboardInterrupt(), 130, "interrupted"),
+        # a full disk, with or without the path (h5py's error names none): one line, not a traceback
+        (OSError(28, "No space left on device"), 2, "the disk is full (No space left on device): make room"),
+        (OSError(28, "No space left on device", "out/report.json"), 2,
+         "the disk is full writing out/report.json (No space left on device)"),
     ],
 )
 def test_main_turns_user_errors_and_ctrl_c_into_one_line(monkeypatch, caplog, error, code, message):
@@ -153,3 +157,33 @@ def test_sigterm_during_the_point_refinement_unwinds_like_ctrl_c_and_removes_the
     assert "SIGTERM (@" not in text and "Traceback" not in text and "stack trace" not in text, text
     assert len(error_lines(text)) == 1 and error_lines(text)[0].endswith("] terminated (SIGTERM)"), text
     assert set(os.listdir(tmp_path)) == {"scene", "tmp"} and os.listdir(scratch) == []
+
+
+@pytest.fixture
+def full_disk(tmp_path):
+    """A folder on a 64 kB tmpfs filled to the last byte (needs root: skipped where mount is refused)."""
+    folder = tmp_path / "full"
+    folder.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(folder)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here: {mounted.stderr.decode().strip()}")
+    try:
+        with open(folder / "filler", "wb", buffering=0) as filler, pytest.raises(OSError, match="No space left"):
+            while True:
+                filler.write(b"\0" * 512)
+        yield folder
+    finally:
+        subprocess.run(["umount", str(folder)], check=True)
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(tmp_path, full_disk):
+    # before: the table printed, then a traceback (OSError: [Errno 28] in write_json)
+    (tmp_path / "gt_test.txt").write_text("a.png 1 0 0 0 0 0 0 525\n")
+    (tmp_path / "results.txt").write_text("a.png 1 0 0 0 0 0 0\n")
+    assert gsff("eval", "--results", "results.txt", "--gt", "gt_test.txt", cwd=tmp_path).returncode == 0
+    done = gsff("eval", "--results", "results.txt", "--gt", "gt_test.txt", "--json", str(full_disk / "report.json"),
+                cwd=tmp_path)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and len(error_lines(done.stderr)) == 1, done.stderr
+    assert "the disk is full" in error_lines(done.stderr)[0] and "No space left on device" in done.stderr
+    assert os.listdir(full_disk) == ["filler"]  # no report, no temporary beside it

@@ -7,15 +7,17 @@ flags made from the settings dataclasses: its presets', ``cli.options``' generat
 ``add_settings`` runs only for the subcommand being run, so that ``gsff --help`` stays fast.
 
 Errors end in one line on stderr, never a traceback (``gsff --debug`` shows it): a :class:`GSFFError` (a mistake
-in a setting or an input, the message naming it and the fix) and an ``OSError`` on a named path (missing,
-unreadable, disk full) exit with code 2, Ctrl-C with 130. SIGTERM (what ``kill``, ``timeout``, Slurm and
-``docker stop`` send) unwinds like Ctrl-C, so the same temporaries are removed and a batch keeps what it wrote,
-and exits with 143. Any other exception is a bug and keeps its traceback.
+in a setting or an input, the message naming it and the fix), an ``OSError`` on a named path (missing,
+unreadable) and a full disk (any ``OSError`` of ``FULL_DISK``, named path or not: h5py's names none) exit with
+code 2, Ctrl-C with 130. SIGTERM (what ``kill``, ``timeout``, Slurm and ``docker stop`` send) unwinds like Ctrl-C,
+so the same temporaries are removed and a batch keeps what it wrote, and exits with 143. Any other exception is a
+bug and keeps its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import logging
 import os
@@ -64,6 +66,10 @@ EXIT_TERMINATED = 143
 number, as shells do)."""
 
 
+FULL_DISK = (errno.ENOSPC, errno.EDQUOT)
+"""errno values of a write that found no room: one line saying so, whichever library raised them."""
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread where the signal arrives: every handler of Ctrl-C handles it too."""
 
@@ -107,7 +113,14 @@ def main(argv: list[str] | None = None) -> int:
         logger.error("%s", error)
         return EXIT_USER_ERROR
     except OSError as error:
-        if error.filename is None or (args is not None and args.debug):
+        if args is not None and args.debug:
+            raise
+        if error.errno in FULL_DISK:
+            where = f" writing {error.filename}" if error.filename else ""
+            logger.error("the disk is full%s (%s): make room or write the output elsewhere; outputs are written "
+                         "whole or not at all, so nothing half-written is left", where, error.strerror or error)
+            return EXIT_USER_ERROR
+        if error.filename is None:
             raise
         logger.error("%s; check that path (gsff --debug shows where it failed)", error)
         return EXIT_USER_ERROR
