@@ -369,3 +369,37 @@ def test_a_default_build_never_imports_ray(tiny_scene_dir, tmp_path):
     )
     subprocess.run([sys.executable, "-c", script], check=True, timeout=600)
     assert (tmp_path / "map" / "descriptors.h5").exists()
+
+
+def test_a_tasks_own_error_comes_back_as_itself_a_bug_as_rays(local_ray):
+    # before: an unreadable training image on a worker was Ray's remote traceback, 15 frames with colour codes
+    from gsff_plugin.errors import InputFileError
+    from gsff_plugin.pipelines.ray_backend import RayExecutor
+
+    message = "view 2: cannot decode the image; copy or export it again"
+
+    def read(scale, item):
+        if item == 2:
+            raise InputFileError(message)
+        if item == 4:
+            raise ValueError("a bug")
+        return item * scale
+
+    class Reader:
+        def __init__(self, scale):
+            self.scale = scale
+
+        def read(self, item):
+            return read(self.scale, item)
+
+    executor = RayExecutor()
+    assert executor.map(read, [1, 3], 10) == [10, 30]
+    calls = [lambda: executor.map(read, [1, 2, 3], 10), lambda: list(executor.actor_map(Reader, (10,), "read",
+                                                                                         [(1,), (2,), (3,)])),
+             lambda: executor.map_reduce(read, sum, [1, 2, 3], 10)]
+    for call in calls:
+        with pytest.raises(InputFileError) as error:
+            call()
+        assert type(error.value) is InputFileError and str(error.value) == message
+    with pytest.raises(local_ray.exceptions.RayTaskError, match="a bug"):  # a bug keeps Ray's traceback
+        executor.map(read, [4], 10)

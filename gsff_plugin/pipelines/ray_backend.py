@@ -12,6 +12,7 @@ the driver, in order, one at a time (point refinement's windows). docs/DISTRIBUT
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -41,6 +42,18 @@ def _run_chunk(fn: Callable, shared: Any, item: Any) -> Any:
 
 def _merge_group(merge: Callable, *parts: Any) -> Any:
     return merge(list(parts))
+
+
+@contextlib.contextmanager
+def _own_errors(ray) -> Iterator[None]:
+    """A task's ``GSFFError`` or ``OSError`` raised as itself (its one line), not as Ray's ``RayTaskError`` that
+    wraps it with the remote traceback; any other error of a task stays Ray's, traceback included (a bug)."""
+    try:
+        yield
+    except ray.exceptions.RayTaskError as error:
+        if isinstance(error.cause, GSFFError | OSError):
+            raise error.cause from None
+        raise
 
 
 class RayExecutor:
@@ -81,12 +94,15 @@ class RayExecutor:
         refs = self._submit(fn, items, shared)
         for index in progress(range(len(refs)), desc="tasks", unit="task"):
             ref, refs[index] = refs[index], None
-            yield self.ray.get(ref)
+            with _own_errors(self.ray):
+                result = self.ray.get(ref)
+            yield result
 
     def map_reduce(self, fn: Callable, merge: Callable, items: Sequence, shared: Any) -> Any:
         merge_task = self.ray.remote(_merge_group).options(num_cpus=1, max_retries=self.max_retries)
         refs = self._submit(fn, items, shared)
-        return self.ray.get(tree_reduce(lambda group: merge_task.remote(merge, *group), refs, FAN_IN))
+        with _own_errors(self.ray):
+            return self.ray.get(tree_reduce(lambda group: merge_task.remote(merge, *group), refs, FAN_IN))
 
     def actor_map(self, actor_class: Callable[..., Any], init_args: tuple, method_name: str,
                   items: Sequence[tuple]) -> Iterator:
@@ -100,8 +116,11 @@ class RayExecutor:
         )
         actors = [actor.remote(*init_args) for _ in range(min(self.slots, max(1, len(items))))]
         try:
-            results = ActorPool(actors).map(lambda a, item: getattr(a, method_name).remote(*item), items)
-            yield from progress(results, desc=method_name, total=len(items), unit="call")
+            results = iter(ActorPool(actors).map(lambda a, item: getattr(a, method_name).remote(*item), items))
+            for _ in progress(range(len(items)), desc=method_name, unit="call"):
+                with _own_errors(self.ray):
+                    result = next(results)
+                yield result
         finally:
             for a in actors:
                 self.ray.kill(a)
