@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -340,30 +341,42 @@ def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no
                               scene_copy.parent / "map", run=RunSettings(device="cuda"))
 
 
-def test_a_map_far_smaller_than_asked_says_why(scene_copy, tmp_path, caplog):
+def test_a_map_far_smaller_than_asked_says_why_and_one_of_a_handful_of_points_is_refused(scene_copy, tmp_path,
+                                                                                           caplog):
     import math
 
     from gsff_plugin.adapters import load_gaussians, write_ply
 
     from gsff_plugin import logger
-    from gsff_plugin.pipelines.build import build_map
+    from gsff_plugin.errors import InvalidGaussiansError
+    from gsff_plugin.pipelines.build import MIN_MAP_POINTS, build_map
 
     gaussians = load_gaussians(scene_copy / "gaussians.ply")[::20]
     gaussians.log_scales = gaussians.log_scales + math.log(30.0)  # blobs far larger than the room's details
     (scene_copy / "gaussians.ply").unlink()
     write_ply(scene_copy / "gaussians.ply", gaussians)
+
+    def build(out, anchors, tau):
+        return build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply", out, run=CPU,
+                         config=BuildConfig.preset("plug", select={"anchors": anchors}, aggregate={"tau": tau},
+                                                   register={"extractor": "aliked-t16", "max_size": 64}))
+
+    # a handful of points (before: written, exit 0): refused, with why, and nothing written
+    with pytest.raises(InvalidGaussiansError, match=r"map is not written: the map has only (\d+) points for 2048 "
+                                                    r"anchors: .* Gaussians reach .*confidence gate passes") as error:
+        build(tmp_path / "map", 2048, 0.1)
+    assert int(re.search(r"only (\d+) points", str(error.value)).group(1)) < MIN_MAP_POINTS
+    assert not (tmp_path / "map").exists()
+    # more points, still far fewer than asked: written, with the note in build.json and a warning
     logger.addHandler(caplog.handler)
     try:
-        gsff_map = build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
-                             tmp_path / "map", run=CPU, config=BuildConfig.preset(
-                                 "plug", select={"anchors": 2048},
-                                 register={"extractor": "aliked-t16", "max_size": 64}))
+        gsff_map = build(tmp_path / "map2", 20000, 0.05)
     finally:
         logger.removeHandler(caplog.handler)
-    record = json.loads((tmp_path / "map" / "build.json").read_text())
+    record = json.loads((tmp_path / "map2" / "build.json").read_text())
     counts, note = record["stats"]["counts"], record["stats"]["small_map"]
-    assert counts["selected"] == len(gsff_map) < 0.05 * 2048
-    assert f"only {len(gsff_map)} points for 2048 anchors" in note
+    assert MIN_MAP_POINTS <= counts["selected"] == len(gsff_map) < 0.05 * min(20000, counts["input"])
+    assert f"only {len(gsff_map)} points for 20000 anchors" in note
     assert f"{counts['after_prefilter']} of the {counts['input']} Gaussians reach" in note
     assert any(r.levelname == "WARNING" and r.getMessage() == note for r in caplog.records)
     assert record["config"]["allow_misaligned"] is False and record["stats"]["alignment"]["likely_misaligned"] is False

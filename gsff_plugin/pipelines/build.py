@@ -35,9 +35,9 @@ from ..build.refine_points import RefinePointsSettings, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
 from ..build.window_cache import make_caches, registration_hook
-from ..config import PRESETS, BuildConfig, RunSettings
+from ..config import PRESETS, BuildConfig, LocalizerConfig, RunSettings
 from ..devices import resolve_device
-from ..errors import FrameMismatchError, InvalidConfigError
+from ..errors import FrameMismatchError, InvalidConfigError, InvalidGaussiansError
 from ..executors import Executor
 from ..features import Extractor, get_extractor
 from ..features.base import MIN_IMAGE_SIZE
@@ -52,6 +52,8 @@ confs: dict[str, dict] = {name: preset.to_dict() for name, preset in PRESETS.ite
 name: what ``main`` takes, as hloc's ``confs``; copy one and change a knob for another build."""
 WINDOWS_PREFIX = "gsff-windows-"
 """Name prefix of the point refinement's temporary folders in ``TMPDIR``."""
+MIN_MAP_POINTS = LocalizerConfig().min_inliers
+"""A map far smaller than asked (``small_map_note``) and with fewer points than this is refused, not written."""
 SMALL_MAP_SHARE = 0.05
 """A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why (the demo
 scene's counts are in docs/RESULTS.md)."""
@@ -248,6 +250,11 @@ def build_map(
         total_seconds=mapping_seconds,
     )
     note = small_map_note(gsff_map.stats["counts"], config) if selector is None else None
+    if note and len(gsff_map) < MIN_MAP_POINTS:
+        raise InvalidGaussiansError(
+            f"{out_dir} is not written: {note}. Fewer than {MIN_MAP_POINTS} points give no pose the localizer's "
+            "confidence gate passes (LocalizerConfig.min_inliers)"
+        )
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
