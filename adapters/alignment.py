@@ -30,6 +30,10 @@ MIN_POINT_SHARE = 0.75
 """Below it the Gaussians are likely in another frame (docs/METHOD.md, "The frame check")."""
 MIN_VISIBLE_SHARE = 0.4
 """Below it the Gaussians are likely in another frame (docs/METHOD.md, "The frame check")."""
+MAX_SCENE_SCALE = 100.0
+"""A Gaussian whose largest standard deviation is over this many times the scene's extent is far beyond it."""
+MAX_OVERSIZED_SHARE = 0.01
+"""Over this share of such Gaussians stops a build (``oversized_share``; ``--allow-large-gaussians`` goes on)."""
 MIN_GAUSSIANS = 100
 """Fewer Gaussians than this are named as too few when the frame check fails (a trained 3DGS has thousands)."""
 MAX_FOCAL_EDGES = 100.0
@@ -171,3 +175,20 @@ def misalignment_cause(num_gaussians: int, views: list[View]) -> str | None:
             return (f"the camera of {view.name} has a focal length of {focal:.4g} px for a {view.width}x"
                     f"{view.height} image (a {degrees:.2g} deg field of view): check the COLMAP cameras' intrinsics")
     return None
+
+
+def oversized_share(gaussians: Gaussians, points_xyz: np.ndarray | None, views: list[View]) -> tuple[float, float]:
+    """``(share, extent)``: the share of the Gaussians whose largest standard deviation is over
+    ``MAX_SCENE_SCALE`` times the scene's extent, and that extent (world units): the diagonal of the box of the
+    middle 98 % of the points3D ``(P, 3)``, or of the views' camera centres where there are fewer than 10 points."""
+    if points_xyz is not None and len(points_xyz) >= 10:
+        corners = np.percentile(np.asarray(points_xyz, dtype=np.float64), [1, 99], axis=0)
+    else:
+        centres = np.array([-np.asarray(v.cam_from_world)[:3, :3].T @ np.asarray(v.cam_from_world)[:3, 3]
+                            for v in views]).reshape(-1, 3)
+        corners = np.stack([centres.min(0), centres.max(0)]) if len(centres) else np.zeros((2, 3))
+    extent = float(np.linalg.norm(corners[1] - corners[0]))
+    if not len(gaussians) or extent <= 0:
+        return 0.0, extent
+    largest = gaussians.log_scales.detach().double().max(dim=1).values.cpu()
+    return float((largest > np.log(MAX_SCENE_SCALE * extent)).double().mean()), extent

@@ -43,7 +43,7 @@ FLAT_NAMES = {
 
 @dataclass(frozen=True)
 class BuildConfig:
-    """Settings of one map build: the method, each stage's settings, and the frame check.
+    """Settings of one map build: the method, each stage's settings, and the input checks' overrides.
 
     A knob is named ``stage.knob`` (``select.anchors``, ``refine_points.radius``): in ``preset`` and ``with_``
     overrides, ``gsff ... --set`` and ``to_dict``; its ``gsff build`` flag is ``--knob`` (the point refinement's
@@ -62,6 +62,9 @@ class BuildConfig:
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})
+    allow_large_gaussians: bool = field(default=False, metadata={
+        "help": "build even when many Gaussians are far larger than the whole scene (by default that stops the "
+                "build before the rasterizer's passes)"})
 
     def __post_init__(self) -> None:
         check_choice(self, "method", METHODS)
@@ -69,8 +72,9 @@ class BuildConfig:
             inner = nested_class(stage)
             if inner is not None and not isinstance(getattr(self, stage.name), inner):
                 raise InvalidConfigError(f"{stage.name} = {getattr(self, stage.name)!r} must be a {inner.__name__}")
-        if not isinstance(self.allow_misaligned, bool):
-            raise InvalidConfigError(f"allow_misaligned = {self.allow_misaligned!r} must be True or False")
+        for name in ("allow_misaligned", "allow_large_gaussians"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidConfigError(f"{name} = {getattr(self, name)!r} must be True or False")
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> BuildConfig:

@@ -330,6 +330,27 @@ def test_misaligned_gaussians_stop_the_build_unless_allowed(scene_copy, no_work,
         _build(no_work, scene_copy, scene_copy.parent / "map", allow_misaligned=True)
 
 
+@pytest.mark.parametrize("share", [0.1, 1.0])
+def test_gaussians_far_larger_than_the_scene_stop_the_build_before_the_rasterizer_unless_allowed(scene_copy, no_work,
+                                                                                                  share):
+    # before: a warning, then a 12-point map and exit 0 (all of them: 233 s and 7 GB instead of 28 s and 1.9)
+    from gsff_plugin.adapters import load_gaussians, write_ply
+
+    from gsff_plugin.errors import InvalidGaussiansError
+
+    gaussians = load_gaussians(scene_copy / "gaussians.ply")
+    count = round(share * len(gaussians))
+    gaussians.log_scales[:count] += 30.0  # 30 log-units: scales stored without their log, say
+    (scene_copy / "gaussians.ply").unlink()
+    write_ply(scene_copy / "gaussians.ply", gaussians)
+    with pytest.raises(InvalidGaussiansError, match=rf"{100 * count / len(gaussians):.1f}% of the {len(gaussians)} "
+                                                    r"Gaussians are over 100 times larger than the whole scene "
+                                                    r"\(.* units across\).*--allow-large-gaussians"):
+        _build(no_work, scene_copy, scene_copy.parent / "map")
+    with pytest.raises(AssertionError, match="heavy work"):  # allowed: the build goes on
+        _build(no_work, scene_copy, scene_copy.parent / "map", allow_large_gaussians=True, allow_misaligned=True)
+
+
 def test_build_stops_on_max_size_too_small_and_cuda_without_a_gpu(scene_copy, no_work):
     from gsff_plugin.errors import InvalidConfigError
 

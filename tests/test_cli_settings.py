@@ -93,6 +93,7 @@ def test_the_build_flags_are_one_per_knob_and_the_point_refinement_is_named_apar
            for knob in ("views", "radius", "min_score", "min_views", "max_residual", "move_scale", "memory_mb",
                         "spill_mb")},
         "allow_misaligned": ["--allow-misaligned", "--no-allow-misaligned"],
+        "allow_large_gaussians": ["--allow-large-gaussians", "--no-allow-large-gaussians"],
     }
     localize = options(subparser("localize"))
     assert localize["refine_radius"].option_strings == ["--refine-radius"]

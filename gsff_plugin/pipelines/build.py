@@ -25,7 +25,7 @@ import torch
 
 from .. import __version__, logger
 from ..adapters import AlignmentReport, check_alignment, load_gaussians, load_image, load_views, read_reconstruction
-from ..adapters.alignment import misalignment_cause
+from ..adapters.alignment import MAX_OVERSIZED_SHARE, MAX_SCENE_SCALE, misalignment_cause, oversized_share
 from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, write_map
@@ -290,7 +290,8 @@ def check_inputs(
 
     In order: the output (``adapters.outputs.check_output``: writable, legal names, not an input, only a map
     folder replaced), the COLMAP files' sizes and model, every training image decoded at its camera's size,
-    the Gaussians, and their frame (FrameMismatchError unless ``config.allow_misaligned``).
+    the Gaussians, their size against the scene's (InvalidGaussiansError unless ``config.allow_large_gaussians``)
+    and their frame (FrameMismatchError unless ``config.allow_misaligned``).
     """
     inputs = [
         ("3DGS file (--gaussians)", gaussians_path), ("COLMAP folder (--colmap)", colmap_dir),
@@ -310,6 +311,13 @@ def check_inputs(
     check_images(views)
     gaussians = load_gaussians(gaussians_path, transforms=transforms).to(device)
     points_xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    share, extent = oversized_share(gaussians, points_xyz, views)
+    if share > MAX_OVERSIZED_SHARE and not config.allow_large_gaussians:
+        raise InvalidGaussiansError(
+            f"{gaussians_path}: {share:.1%} of the {len(gaussians)} Gaussians are over {MAX_SCENE_SCALE:g} times "
+            f"larger than the whole scene ({extent:.3g} units across): scales stored as standard deviations "
+            "instead of their logs, or a broken export? Pass --allow-large-gaussians to build anyway"
+        )
     alignment = check_alignment(gaussians, views, points_xyz=points_xyz if len(points_xyz) else None,
                                 warn=config.allow_misaligned)
     if alignment.likely_misaligned and not config.allow_misaligned:
