@@ -1,8 +1,8 @@
 """Accuracy benchmark: SplitGS-Loc against its ablations and a classic SfM map, on synthetic and real images.
 
 Rows (one extractor, one localizer and one RANSAC setting for all; by default the paper's setting: features
-sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer sparse``;
-``--features disk --sample-at centre --localizer default`` measures the project's defaults instead):
+sampled at the argmax pixels, ``--sample-at argmax``, and STDLoc's sparse localizer, ``--localizer-preset sparse``;
+``--extractor disk --sample-at centre --localizer-preset default`` measures the project's defaults instead):
 - SplitGS-Loc and PlugGS-Loc: ``build.build_map`` with the paper's presets (``split``, ``plug``);
 - SplitGS-Loc + point refinement (``split-refine``): ``split`` with ``refine_points.enabled`` (``build.refine_points``);
 - Projection+Average (paper Table 3b): ``build_map(selector="proj-avg")`` at PlugGS-Loc's anchor budget;
@@ -303,12 +303,12 @@ def sweep_configs() -> list[tuple[str, str, BuildConfig | None, dict]]:
 
 
 def run_sweep(scene_spec: SceneSpec, args, work: Path, localizer: LocalizerConfig) -> str:
-    scenes = prepare(scene_spec, work, args.features, args.data)
-    shared = SharedDetections(get_extractor(args.features, args.device, args.precision))
+    scenes = prepare(scene_spec, work, args.extractor, args.data)
+    shared = SharedDetections(get_extractor(args.extractor, args.device, args.precision))
     done: dict[tuple, dict] = {}
     rows = []
     for series, row, values in sweep_configs():
-        config = row_config(row, args.features, **{"register.sample_at": args.sample_at,
+        config = row_config(row, args.extractor, **{"register.sample_at": args.sample_at,
                                                     "register.precision": args.precision, **values})
         key = (row, config)
         if key not in done:
@@ -339,13 +339,13 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="scene cache and map folders")
     add_data_argument(parser)
     parser.add_argument("--out", default=None, help="markdown output (default: <work>/accuracy[-quick|-sweep].md)")
-    parser.add_argument("--features", default="aliked-t16", help="one extractor for every row and query")
+    parser.add_argument("--extractor", default="aliked-t16", help="one extractor for every row and query")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--scenes", nargs="+", default=None, help="only these scene names of the suite")
     parser.add_argument("--sample-at", choices=["argmax", "centre", "auto"], default="argmax",
                         help="where registration samples the features (argmax: the paper's)")
-    parser.add_argument("--localizer", choices=["sparse", "default", "fast"], default="sparse",
+    parser.add_argument("--localizer-preset", choices=["sparse", "default", "fast"], default="sparse",
                         help="localizer preset (sparse: STDLoc's, no refinement)")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
                         help="extractor arithmetic of every map and query (auto: bfloat16 DISK on AMX CPUs, the "
@@ -354,13 +354,13 @@ def main() -> None:
     logger.setLevel(logging.WARNING)
     suite = "quick" if args.quick else "smoke" if args.smoke else args.suite
     args.out = args.out or str(args.work / f"accuracy-{suite}{'-sweep' if args.sweep else ''}.md")
-    localizer = LocalizerConfig.preset(args.localizer, precision=args.precision)
+    localizer = LocalizerConfig.preset(args.localizer_preset, precision=args.precision)
     start = time.perf_counter()
     load = os.getloadavg()[0]
     specs = [s for s in SUITES[suite] if args.scenes is None or s.name in args.scenes]
     header = [f"## accuracy benchmark ({suite}{', sweep' if args.sweep else ''})", "",
-              f"Features {args.features} at 640 px for every row and query, sampled at {args.sample_at}; localizer "
-              f"{args.localizer} {localizer}; precision {args.precision}; device "
+              f"Features {args.extractor} at 640 px for every row and query, sampled at {args.sample_at}; localizer "
+              f"{args.localizer_preset} {localizer}; precision {args.precision}; device "
               f"{args.device}; load average at start {load:.1f}.", ""]
     if args.sweep:
         body = run_sweep(next(s for s in specs if s.kind == "synthetic"), args, args.work, localizer)
@@ -368,19 +368,19 @@ def main() -> None:
     else:
         results, sections = {}, []
         for spec in specs:
-            scenes = prepare(spec, args.work, args.features, args.data)
-            shared = SharedDetections(get_extractor(args.features, args.device, args.precision))
+            scenes = prepare(spec, args.work, args.extractor, args.data)
+            shared = SharedDetections(get_extractor(args.extractor, args.device, args.precision))
             results[spec.name] = []
             for row in args.rows:
                 if row == "split-refine" and not shared.extractor.has_dense_descriptors:
-                    print(f"{spec.name:>22} {LABELS[row]:>22}: skipped ({args.features} has no dense "
+                    print(f"{spec.name:>22} {LABELS[row]:>22}: skipped ({args.extractor} has no dense "
                           "descriptors)", flush=True)
                     continue
                 split = [e for e in results[spec.name] if e["row"] == "split"]
                 overrides = {"register.sample_at": args.sample_at, "register.precision": args.precision}
                 if row == "nn-upsampling" and split:  # equal map size: 4 points per chosen parent
                     overrides["select.anchors"] = max(1, round(split[0]["map_points"] / 4))
-                config = None if row == "sfm" else row_config(row, args.features, **overrides)
+                config = None if row == "sfm" else row_config(row, args.extractor, **overrides)
                 clock = time.perf_counter()
                 results[spec.name].append(run_row(row, scenes, config, localizer, args.work,
                                                   args.device, shared))

@@ -107,12 +107,12 @@ def reduce_times(view_counts: list[int], num_gaussians: int, hits_per_view: int,
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--preset", default="outdoor", help="the synthetic scene's preset (gsff synth --preset)")
+    parser.add_argument("--scene", default="outdoor", help="the synthetic scene's preset (gsff synth --preset)")
     parser.add_argument("--gaussians", type=int, help="Gaussians of the scene (default: the preset's)")
     parser.add_argument("--views", type=int, help="training views (default: the preset's)")
     parser.add_argument("--size", type=int, nargs=2, metavar=("W", "H"), help="image size (default: the preset's)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--method", default="split")
+    parser.add_argument("--preset", default="split", help="the build preset (gsff build --preset)")
     parser.add_argument("--reduce-views", type=int, nargs="+", default=[64, 256, 1024])
     parser.add_argument("--reduce-gaussians", type=int, default=100_000)
     parser.add_argument("--work", type=Path, help="folder for the scene and maps (default: a temporary one)")
@@ -121,10 +121,10 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true", help="the smallest setting (see above)")
     args = parser.parse_args()
     if args.smoke:
-        args.preset, args.gaussians, args.views, args.size, args.workers = "tiny", 9000, 6, (160, 120), [1]
+        args.scene, args.gaussians, args.views, args.size, args.workers = "tiny", 9000, 6, (160, 120), [1]
         args.reduce_views, args.reduce_gaussians = [64], 10_000
     if args.one is not None:
-        build_run(args.work / "scene", args.work, args.one, args.method)
+        build_run(args.work / "scene", args.work, args.one, args.preset)
         return
     if args.reduce_only:
         reduce_times(args.reduce_views, args.reduce_gaussians, hits_per_view=args.reduce_gaussians // 10)
@@ -137,20 +137,20 @@ def main() -> None:
     work = args.work or Path(tempfile.mkdtemp(prefix="gsff-distributed-"))
     scene_dir = work / "scene"
     if not (scene_dir / "gaussians.ply").exists():
-        scene = make_scene(args.preset, seed=0, num_train=args.views, num_query=1, size=args.size,
+        scene = make_scene(args.scene, seed=0, num_train=args.views, num_query=1, size=args.size,
                            num_gaussians=args.gaussians)
         write_scene(scene, scene_dir, overwrite=True)
     from gsff_plugin.adapters import load_views
 
     num_views = len(load_views(scene_dir / "sparse", scene_dir / "images"))
-    print(f"{args.preset} scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
+    print(f"{args.scene} scene: {args.gaussians or 'preset'} Gaussians, {num_views} training views; load average "
           f"{os.getloadavg()[0]:.1f}, {os.cpu_count()} CPUs\n")
     print("| run | wall s | driver peak MB | worker peak MB | largest point (units) / track (px) difference "
           "from the single process | load average |")
     print("|---|---|---|---|---|---|", flush=True)
     for workers in [0, *args.workers]:
         subprocess.run([sys.executable, "-m", "benchmarks.distributed", "--one", str(workers), "--work", str(work),
-                        "--method", args.method], check=True)
+                        "--preset", args.preset], check=True)
     reduce_times(args.reduce_views, args.reduce_gaussians, hits_per_view=args.reduce_gaussians // 10)
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
