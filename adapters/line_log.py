@@ -15,14 +15,16 @@ from ..errors import GSFFError
 
 
 class LineLog:
-    """Lines appended to ``path`` (created, or emptied if it exists) until ``close``; a context manager."""
+    """Lines appended to ``path`` (created, or emptied if it exists, or with ``keep`` continued after its lines)
+    until ``close``; a context manager."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, keep: bool = False) -> None:
         self.path = Path(path)
         self.lines = 0
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+            flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if keep else os.O_TRUNC)
+            self._fd = os.open(self.path, flags, 0o644)
         except OSError as error:
             raise GSFFError(f"{self.path}: cannot write ({error.strerror}); choose a writable output") from error
 

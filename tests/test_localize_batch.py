@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 from gsff_plugin.adapters import read_results, write_query_list
+from gsff_plugin.adapters.hloc_io import result_line
 from gsff_plugin.adapters.map_io import write_map
 from gsff_plugin.adapters.synthetic_io import write_png
 from test_map_io import make_map
@@ -20,8 +21,8 @@ from test_map_io import make_map
 import gsff_plugin.pipelines.localize as localize_module
 from gsff_plugin import logger
 from gsff_plugin.cli import main
-from gsff_plugin.config import RunSettings
-from gsff_plugin.errors import InputFileError, MapFormatError, OutputPathError
+from gsff_plugin.config import LocalizerConfig, RunSettings
+from gsff_plugin.errors import InputFileError, InvalidConfigError, MapFormatError, OutputPathError
 from gsff_plugin.pipelines.localize import localize, stats_paths
 from gsff_plugin.query.result import LocalizationResult
 
@@ -288,3 +289,36 @@ def test_hloc_style_main_runs_a_named_conf_and_returns_the_results_path(tmp_path
         assert_poses(out, names)
     with pytest.raises(InvalidConfigError, match=r"^conf: unknown LocalizerConfig field\(s\) num_keypoint, tau; "):
         localize_module.main({"num_keypoint": 1, "tau": 0.5}, map_dir, queries, images, tmp_path / "r.txt")
+
+
+def test_a_stopped_batch_resumes_where_it_stopped(tmp_path, map_dir, calls, caplog):
+    # before: a rerun started over; --resume keeps the finished queries and runs only the others
+    names = ["a.png", "bb.png", "ccc.png", "dddd.png", "eeeee.png"]
+    queries, images = scene(tmp_path, names, missing=["bb.png"])  # bb.png fails (missing): a finished query too
+
+    def interrupt():
+        raise KeyboardInterrupt
+
+    calls.action["dddd.png"] = interrupt
+    out = tmp_path / "results.txt"
+    with captured(caplog), pytest.raises(KeyboardInterrupt):
+        localize(map_dir, queries, images, out, run=CPU)
+    logger.removeHandler(caplog.handler)
+    assert calls.names == ["a.png", "ccc.png", "dddd.png"]
+    # a pose whose statistics line was never written (a process killed between the two): that query runs again
+    with out.open("a") as results:
+        results.write(result_line("dddd.png", known_pose("dddd.png")) + "\n")
+    del calls.action["dddd.png"]
+    calls.names.clear()
+    with pytest.raises(InvalidConfigError, match=r"--resume: .*results_summary.json was written with other "
+                                                 r"localizer settings \(num_keypoints\)"):
+        localize(map_dir, queries, images, out, config=LocalizerConfig(num_keypoints=512), run=CPU, resume=True)
+    assert calls.names == []
+    code = main(["localize", "--map", str(map_dir), "--queries", str(queries), "--images", str(images),
+                 "--out", str(out), "--device", "cpu", "--resume"])
+    assert code == 0 and calls.names == ["dddd.png", "eeeee.png"]
+    assert_poses(out, ["a.png", "ccc.png", "dddd.png", "eeeee.png"])
+    assert [r["name"] for r in stats_of(out)] == names  # one line each, in the list's order
+    summary = json.loads(stats_paths(out)[1].read_text())
+    assert (summary["num_queries"], summary["num_localized"], "interrupted" in summary) == (5, 4, False)
+    assert list(summary["failed"]) == ["bb.png"]

@@ -16,6 +16,9 @@ def register(subparsers) -> None:
     parser.add_argument("--queries", required=True, help="hloc query list with intrinsics: name MODEL w h params...")
     parser.add_argument("--images", required=True, help="folder the query names are relative to")
     parser.add_argument("--out", required=True, help="results file to write")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the queries that --out's statistics already hold (a batch that was stopped) and "
+                             "run only the others, with the same settings")
     parser.set_defaults(func=run, add_settings=add_settings)
 
 
@@ -37,7 +40,10 @@ def run(args) -> int:
 
     config = LocalizerConfig.preset(args.preset, **config_arguments(args, LocalizerConfig))
     try:
-        results = localize(args.map, args.queries, args.images, args.out, config=config, run=run_settings(args))
-    except KeyboardInterrupt:  # localize has said what it kept
-        return 130
+        results = localize(args.map, args.queries, args.images, args.out, config=config, run=run_settings(args),
+                           resume=args.resume)
+    except KeyboardInterrupt as stop:  # localize has said what it kept
+        from . import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated
+
+        return EXIT_TERMINATED if isinstance(stop, Terminated) else EXIT_INTERRUPTED
     return 0 if any(r.success for r in results) else 1

@@ -21,7 +21,7 @@ import pycolmap
 
 from .. import logger
 from ..adapters.atomic import atomic_write_text
-from ..adapters.hloc_io import read_query_list, result_line
+from ..adapters.hloc_io import read_query_list, read_results, result_line
 from ..adapters.line_log import LineLog
 from ..adapters.map_io import read_map
 from ..adapters.outputs import check_output_files
@@ -64,9 +64,12 @@ def localize(
     out: str | Path,
     config: LocalizerConfig | None = None,
     run: RunSettings | None = None,
+    resume: bool = False,
 ) -> list[LocalizationResult]:
     """Localize every query of an hloc query list and write ``out`` (hloc results), ``out`` with the suffix
     ``_stats.jsonl`` (one JSON record per query) and ``_summary.json``. Returns the per-query results.
+    ``resume``: the queries that ``out``'s statistics already hold (a batch that was stopped) are kept, not run
+    again, and the others appended (``_finished``; other localizer settings than those recorded are an error).
 
     Results and statistics are appended as each query finishes (``adapters.line_log``); a query that fails for
     any reason (its exception included) is a stats line with its reason and a warning, and the batch goes on.
@@ -91,15 +94,19 @@ def localize(
         _require_some_images(images_dir, [name for name, _ in query_list])
         gsff_map = read_map(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
+        done = _finished(out, config) if resume else {}
         executor = make_executor(run) or LocalExecutor()
     except KeyboardInterrupt:
         logger.error("interrupted before the first query; nothing was written")
         raise
-    results: list[LocalizationResult] = []
+    results: list[LocalizationResult] = list(done.values())
+    if done:
+        logger.info("resuming %s: %d of the %d queries are done, %d to run", out, len(done), len(query_list),
+                    sum(name not in done for name, _ in query_list))
     try:
         outcomes = executor.actor_map(QueryLocalizer, (str(map_dir), str(images_dir), config, device), "localize",
-                                      query_list)
-        _write_batch(outcomes, out, results)
+                                      [query for query in query_list if query[0] not in done])
+        _write_batch(outcomes, out, results, keep=bool(done))
     except KeyboardInterrupt:
         _write_summary(out, results, config, interrupted=True)
         logger.error("interrupted after %d of %d queries; their results are in %s, their stats in %s",
@@ -116,10 +123,37 @@ def localize(
     return results
 
 
-def _write_batch(outcomes: Iterator[LocalizationResult], out: Path, results: list[LocalizationResult]) -> None:
+def _finished(out: Path, config: LocalizerConfig) -> dict[str, LocalizationResult]:
+    """The queries an earlier batch into ``out`` finished, by name: those with a statistics line (and, when they
+    succeeded, their pose line). ``out`` and its statistics are rewritten to hold exactly those (a pose whose
+    statistics line was never written is dropped: that query runs again). InvalidConfigError when the earlier
+    summary records other localizer settings."""
+    stats_path, summary_path = stats_paths(out)
+    if not stats_path.exists():
+        return {}
+    recorded = json.loads(summary_path.read_text()).get("config") if summary_path.exists() else None
+    if recorded is not None and recorded != dataclasses.asdict(config):
+        changed = sorted(k for k, v in dataclasses.asdict(config).items() if recorded.get(k) != v)
+        raise InvalidConfigError(f"--resume: {summary_path} was written with other localizer settings "
+                                 f"({', '.join(changed)}); resume with the same settings, or choose another --out")
+    poses = read_results(out) if out.exists() else {}
+    names = {field.name for field in dataclasses.fields(LocalizationResult)} - {"cam_from_world"}
+    done = {}
+    for line in stats_path.read_text().splitlines():
+        record = {key: value for key, value in json.loads(line).items() if key in names}
+        pose = poses.get(record["name"])
+        if not record["success"] or pose is not None:
+            done[record["name"]] = LocalizationResult(**record, cam_from_world=pose if record["success"] else None)
+    atomic_write_text(out, "".join(result_line(name, r.cam_from_world) + "\n" for name, r in done.items() if r.success))
+    atomic_write_text(stats_path, "".join(json.dumps(r.stats()) + "\n" for r in done.values()))
+    return done
+
+
+def _write_batch(outcomes: Iterator[LocalizationResult], out: Path, results: list[LocalizationResult],
+                 keep: bool = False) -> None:
     """The loop of ``localize``: each result of ``outcomes`` appended to ``results`` and its lines written at once
-    (its pose to ``out`` when it succeeded, its statistics always)."""
-    with LineLog(out) as poses, LineLog(stats_paths(out)[0]) as stats:
+    (its pose to ``out`` when it succeeded, its statistics always); ``keep``: after the lines already there."""
+    with LineLog(out, keep) as poses, LineLog(stats_paths(out)[0], keep) as stats:
         for result in outcomes:
             if result.success:
                 poses.append(result_line(result.name, result.cam_from_world))
