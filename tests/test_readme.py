@@ -111,3 +111,17 @@ def test_the_with_hloc_section_runs_as_written_with_hlocs_own_code(tmp_path, mon
     seen = ["query/0000.png", "query/0001.png", "query/0003.png"]
     errors = compute_errors({n: gt[n] for n in seen}, {n: poses[n] for n in seen})
     assert np.all(errors.t_err < 0.06) and np.all(errors.r_err < 3.0), (errors.t_err, errors.r_err)
+
+
+def test_the_use_section_parses_with_the_commands_it_names():
+    """Every command of the README's "Use" block is parsed by the ``gsff`` parser as written (its paths are
+    placeholders, so nothing runs): a renamed or removed flag fails here."""
+    from gsff_plugin.cli import build_parser
+
+    (block,) = section_blocks("Use")["bash"]
+    commands = [line.split("#")[0].split() for line in block.replace("\\\n", " ").splitlines()]
+    commands = [[word.strip('"') for word in words[1:]] for words in commands if words[:1] == ["gsff"]]
+    assert {words[0] for words in commands} == {"build", "localize", "eval", "synth", "cambridge", "7scenes"}
+    for words in commands:
+        args = build_parser(words[0]).parse_args(words)
+        assert args.command == words[0] and callable(args.func)
