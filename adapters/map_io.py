@@ -359,3 +359,12 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
         )
     except MapFormatError as error:
         raise MapFormatError(f"{folder}: {error}; {_rebuild(folder)}") from error
+
+
+def map_folder_bytes(num_points: int, num_observations: int, dim: int, num_views: int) -> int:
+    """About the bytes a map folder of ``num_points`` points with ``num_observations`` track entries in all,
+    ``dim``-D descriptors and ``num_views`` views takes on disk: per point its float16 descriptor, position, ids and
+    score (``descriptors.h5``) and its ``points3D.bin`` record; per track entry its keypoint, descriptor and score
+    (``features.h5``), its 2D point (``images.bin``) and its track element (``points3D.bin``); per view its records
+    and groups. Within 1 % of the demo and tiny maps' folders."""
+    return num_points * (2 * dim + 91) + num_observations * (2 * dim + 44) + 4096 * (num_views + 2)

@@ -20,6 +20,7 @@ write are dealt with (``atomic.sweep_temporaries``).
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable
 from pathlib import Path
@@ -34,6 +35,23 @@ def _nearest_existing(path: Path) -> Path:
     while not os.path.lexists(path) and path != path.parent:
         path = path.parent
     return path
+
+
+ROOM_MARGIN_MB = 16
+"""Room kept beside an output's estimated size (``check_room``), for the file system's own blocks."""
+
+
+def check_room(path: str | Path, needed_bytes: int, what: str) -> None:
+    """OutputPathError when the disk that ``path`` will be written on has less free room than ``needed_bytes``
+    plus a tenth and ``ROOM_MARGIN_MB``; ``what`` names the output in the message."""
+    folder = _nearest_existing(Path(path).absolute().parent)
+    free = shutil.disk_usage(folder).free
+    wanted = 1.1 * needed_bytes + ROOM_MARGIN_MB * 2**20
+    if free < wanted:
+        raise OutputPathError(
+            f"{path}: the {what} will take about {needed_bytes / 2**20:.0f} MB, and the disk of {folder} has "
+            f"{free / 2**20:.0f} MB free; make room there or choose another place"
+        )
 
 
 def _name_max(folder: Path) -> int:

@@ -474,3 +474,35 @@ def test_demo_failure_in_a_new_folder_removes_it(demo_scene, tmp_path, monkeypat
     with pytest.raises(KeyboardInterrupt):
         run_demo(tmp_path / "demo", run=CPU, scene=demo_scene)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_room_for_the_map_is_checked_before_registration_and_the_estimate_holds(scene_copy, tmp_path,
+                                                                                    monkeypatch):
+    # before: the whole build ran, then h5py's OSError [Errno 28] writing features.h5
+    from types import SimpleNamespace
+
+    import gsff_plugin.adapters.outputs as outputs
+
+    import gsff_plugin.pipelines.build as build
+    from gsff_plugin.errors import OutputPathError
+
+    config = BuildConfig.preset("plug", select={"anchors": 2048}, register={"extractor": "aliked-t16", "max_size": 96})
+    estimates = []
+    estimate = build.map_folder_bytes
+    monkeypatch.setattr(build, "map_folder_bytes", lambda *args: estimates.append(estimate(*args)) or estimates[-1])
+    gsff_map = build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
+                               tmp_path / "map", config=config, run=CPU)
+    written = sum(path.stat().st_size for path in (tmp_path / "map").rglob("*") if path.is_file())
+    assert len(gsff_map) > 1000 and 0.99 * written < estimates[0] < 1.01 * written, (estimates, written)
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("registration started without room for the map")
+
+    monkeypatch.setattr(build, "map_from_selection", no_work)
+    free = estimates[0]  # the map would fit, but not with the margin
+    monkeypatch.setattr(outputs.shutil, "disk_usage", lambda path: SimpleNamespace(free=free))
+    with pytest.raises(OutputPathError, match=rf"map2: the map folder will take about {estimates[0] / 2**20:.0f} MB, "
+                                              rf"and the disk of .* has {free / 2**20:.0f} MB free; make room"):
+        build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
+                        tmp_path / "map2", config=config, run=CPU)
+    assert not (tmp_path / "map2").exists()

@@ -28,8 +28,8 @@ from ..adapters import AlignmentReport, check_alignment, load_gaussians, load_im
 from ..adapters.alignment import MAX_OVERSIZED_SHARE, MAX_SCENE_SCALE, misalignment_cause, oversized_share
 from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
-from ..adapters.map_io import BUILD_FILE, write_map
-from ..adapters.outputs import check_output
+from ..adapters.map_io import BUILD_FILE, map_folder_bytes, write_map
+from ..adapters.outputs import check_output, check_room
 from ..baselines import SELECTORS
 from ..build.refine_points import RefinePointsSettings, refine_points
 from ..build.register import LoadImageFn, register_descriptors
@@ -232,6 +232,8 @@ def build_map(
     refine = config.refine_points if config.refine_points.runs(extractor.has_dense_descriptors) else None
     ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision})
     recorded = {**ran.to_dict(), "selector": selector, "device": device}
+    check_room(out_dir, map_folder_bytes(len(selection.gaussians), int(selection.weight_sets.offsets[-1]),
+                                         extractor.dim, len(views)), "map folder")
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded,
         config.register.max_size, sample_at=config.register.sample_at, executor=executor,
