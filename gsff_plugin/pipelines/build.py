@@ -6,8 +6,9 @@ refinement (``build.refine_points``; by default with extractors that have dense 
 ``RefinePointsSettings.runs``), export (``adapters.map_io.write_map``, atomic: an interrupted build leaves no
 map folder behind).
 
-``build_map`` takes a preset name and overrides or a whole ``BuildConfig``; ``main(conf, ...)`` takes one of
-the named nested dicts of ``confs`` (hloc's style) and returns the map folder.
+``build_map`` takes a ``BuildConfig`` (``BuildConfig.preset(name, **overrides)`` for a preset) and the run's
+``RunSettings``; ``main(conf, ...)`` takes one of the named nested dicts of ``confs`` (hloc's style) and returns the
+map folder.
 """
 
 from __future__ import annotations
@@ -232,6 +233,12 @@ def build_map(
     refine = config.refine_points if config.refine_points.runs(extractor.has_dense_descriptors) else None
     ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision})
     recorded = {**ran.to_dict(), "selector": selector, "device": device}
+    note = small_map_note(selection.counts, config) if selector is None else None
+    if note and len(selection.gaussians) < MIN_MAP_POINTS:  # known before registration, the heavy part
+        raise InvalidGaussiansError(
+            f"{out_dir} is not written: {note}. Fewer than {MIN_MAP_POINTS} points give no pose the localizer's "
+            "confidence gate passes (LocalizerConfig.min_inliers)"
+        )
     check_room(out_dir, map_folder_bytes(len(selection.gaussians), int(selection.weight_sets.offsets[-1]),
                                          extractor.dim, len(views)), "map folder")
     gsff_map = map_from_selection(
@@ -251,12 +258,6 @@ def build_map(
         timings=timings,
         total_seconds=mapping_seconds,
     )
-    note = small_map_note(gsff_map.stats["counts"], config) if selector is None else None
-    if note and len(gsff_map) < MIN_MAP_POINTS:
-        raise InvalidGaussiansError(
-            f"{out_dir} is not written: {note}. Fewer than {MIN_MAP_POINTS} points give no pose the localizer's "
-            "confidence gate passes (LocalizerConfig.min_inliers)"
-        )
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
