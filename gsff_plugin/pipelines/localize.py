@@ -77,10 +77,11 @@ def localize(
     any work: outputs that are inputs, a wrong images folder and a map the extractor cannot match are errors.
     ``config``: the localizer settings (default ``LocalizerConfig()``); ``run``: the run settings (default
     ``RunSettings()``; its ``overwrite`` is not used: the results files are always replaced, never an input). The
-    queries run on ``QueryLocalizer`` actors (``Executor.actor_map``), each reading the map folder once: one in
-    this process, or with ``run.workers`` (a local Ray) or ``run.ray_address`` (a running cluster) one per Ray
-    worker (``ray_backend.make_executor``, docs/DISTRIBUTED.md); the lines are written in the query list's order
-    as the results come back. ``run.device``: auto | cpu | cuda[:N], resolved here (and on each worker).
+    queries run on ``QueryLocalizer`` actors (``Executor.actor_map``): one in this process, on the map loaded for
+    the checks, or with ``run.workers`` (a local Ray) or ``run.ray_address`` (a running cluster) one per Ray
+    worker, each reading the map folder once (``ray_backend.make_executor``, docs/DISTRIBUTED.md); the lines are
+    written in the query list's order as the results come back. ``run.device``: auto | cpu | cuda[:N], resolved
+    here (and on each worker).
     """
     config = config or LocalizerConfig()
     run = run or RunSettings()
@@ -95,7 +96,7 @@ def localize(
         gsff_map = read_map(map_dir, with_tracks=False)
         _check_map(gsff_map, Path(map_dir), config, device)
         done = _finished(out, config) if resume else {}
-        executor = make_executor(run) or LocalExecutor()
+        executor = make_executor(run)
     except KeyboardInterrupt:
         logger.error("interrupted before the first query; nothing was written")
         raise
@@ -104,7 +105,9 @@ def localize(
         logger.info("resuming %s: %d of the %d queries are done, %d to run", out, len(done), len(query_list),
                     sum(name not in done for name, _ in query_list))
     try:
-        outcomes = executor.actor_map(QueryLocalizer, (str(map_dir), str(images_dir), config, device), "localize",
+        # in this process the actor takes the map already loaded; a Ray actor reads the folder once
+        source, executor = (gsff_map, LocalExecutor()) if executor is None else (str(map_dir), executor)
+        outcomes = executor.actor_map(QueryLocalizer, (source, str(images_dir), config, device), "localize",
                                       [query for query in query_list if query[0] not in done])
         _write_batch(outcomes, out, results, keep=bool(done))
     except KeyboardInterrupt:
@@ -162,8 +165,6 @@ def _write_batch(outcomes: Iterator[LocalizationResult], out: Path, results: lis
                 logger.warning("query %s not localized: %s%s", result.name, result.reason, details)
             stats.append(json.dumps(result.stats()))
             results.append(result)
-
-
 
 
 def _require_some_images(images_dir: Path, names: list[str]) -> None:
@@ -238,17 +239,17 @@ def summarize(results: list[LocalizationResult], config: LocalizerConfig) -> dic
     }
 
 
-
 class QueryLocalizer:
     """A loaded map and the query images' folder, localizing queries one at a time: the actor of ``localize``'s
     ``executor.actor_map`` (one per Ray actor with ``--workers``, each loading the map once; one in this process
     without). A query that fails is returned with its reason, never raised (KeyboardInterrupt aside)."""
 
-    def __init__(self, map_dir: str | Path, images_dir: str | Path, config: LocalizerConfig | None = None,
+    def __init__(self, gsff_map: GSFFMap | str | Path, images_dir: str | Path, config: LocalizerConfig | None = None,
                  device: str = "auto") -> None:
+        """``gsff_map``: a loaded map, or its folder (read here)."""
         self.config = config or LocalizerConfig()
         self.device = resolve_device(device)
-        self.map = read_map(map_dir, with_tracks=False)
+        self.map = gsff_map if isinstance(gsff_map, GSFFMap) else read_map(gsff_map, with_tracks=False)
         self.images_dir = Path(images_dir)
 
     def localize(self, name: str, camera: pycolmap.Camera) -> LocalizationResult:
