@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.stem not in ("__init__", "__main__",
                                                                                         "common"))
 ELSEWHERE = {"device_check": "tests/test_device_check.py"}
-SMOKED = {"accuracy", "aggregation_memory", "confidence_gate", "distributed", "ground_truth_noise", "localize",
-          "paired_queries", "raster", "sampling", "splitting", "throughput"}
+SMOKED = {"accuracy", "aggregation_memory", "confidence_gate", "distributed", "ground_truth_noise", "hloc_route",
+          "localize", "paired_queries", "raster", "sampling", "splitting", "throughput"}
 pytestmark = pytest.mark.slow
 NUMBER = r"[-+]?\d[\d,]*\.?\d*(?:e[-+]?\d+)?|inf|nan"
 
@@ -160,6 +160,31 @@ def test_ground_truth_noise(tmp_path):
     assert int(measured.group(3)) == int((errors_a < errors_b).sum())
     for probability in re.findall(r"with probability (\S+)", printed):
         assert 0 <= float(probability) <= 1
+
+
+VENDOR = ROOT.parent / "shared" / "vendor"
+
+
+@pytest.mark.skipif(not (VENDOR / "hloc").is_dir(), reason="hloc is not beside the checkout (../shared/vendor/hloc)")
+def test_hloc_route(tmp_path):
+    printed = run("hloc_route", "--smoke", "--work", tmp_path, timeout=1200)
+    header, rows = table(printed, "| map ")
+    assert header == ["map", "median cm / deg", "1cm/1deg", "5cm/5deg", "features.h5 MB", "sparse/ MB",
+                      "descriptors.h5 MB", "folder MB", "match + localize ms/query"]
+    by_label = {row[0]: row for row in rows}
+    assert list(by_label) == ["gsff", "sfm"]
+    # the README's hloc route on this scene's map measured 1.6 to 3.8 cm on three of the four queries
+    t_cm, r_deg = numbers(by_label["gsff"][1])
+    assert 0 < t_cm < 6 and 0 < r_deg < 3
+    (sfm_dir,) = tmp_path.glob("sfm-*")
+    for label, folder in (("gsff", tmp_path / "tiny-map"), ("sfm", sfm_dir)):  # the sizes are the files'
+        assert float(by_label[label][4]) == pytest.approx((folder / "features.h5").stat().st_size / 1e6, abs=0.006)
+        assert float(by_label[label][6]) == pytest.approx((folder / "descriptors.h5").stat().st_size / 1e6, abs=0.006)
+    paired = re.findall(r"sfm against gsff: lower (\w+) error on (\d+), higher on (\d+) \(sign test p = (\S+)\)",
+                        printed)
+    assert [kind for kind, *_ in paired] == ["translation", "rotation"]
+    for _, wins, losses, p in paired:
+        assert int(wins) + int(losses) <= 4 and 0 < float(p) <= 1
 
 
 def test_localize():

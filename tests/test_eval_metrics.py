@@ -193,3 +193,29 @@ def test_rotation_error_of_slightly_non_orthonormal_poses_is_not_clipped_to_zero
     r_gt = np.eye(3) * (1 + 2e-4)
     error = rotation_errors_deg(r_gt[None], r_est[None])[0]
     assert abs(error - 0.5) < 1e-6
+
+
+def test_sign_test_is_the_binomial_tail_of_a_fair_coin():
+    from gsff_plugin.eval.paired import sign_test
+
+    # closed forms: 5 : 0 -> 2 * 1/32; 9 : 4 (n 13) -> 2 * (1 + 13 + 78 + 286 + 715) / 8192
+    assert sign_test(5, 0) == pytest.approx(2 / 32)
+    assert sign_test(4, 9) == pytest.approx(2 * 1093 / 8192)
+    assert sign_test(6, 6) == 1.0 and sign_test(0, 0) == 1.0
+    # a Monte-Carlo fair coin over 55 queries: the share of splits at least as uneven as 38 : 17
+    flips = np.random.default_rng(0).integers(0, 2, size=(200_000, 55)).sum(axis=1)
+    share = np.mean(np.minimum(flips, 55 - flips) <= 17)
+    assert sign_test(38, 17) == pytest.approx(share, abs=0.002) and sign_test(38, 17) < 0.01
+
+
+def test_paired_comparison_counts_a_failed_query_as_a_loss_and_leaves_ties_out():
+    from gsff_plugin.eval.paired import compare_paired
+
+    a = np.array([1.0, 2.0, 4.0, np.inf, 3.0])
+    b = np.array([0.5, 2.0, 8.0, 1.0, np.inf])
+    result = compare_paired(a, b)
+    assert (result.wins, result.losses) == (2, 2)  # 0.5 < 1 and 1 < inf; 8 > 4 and inf > 3; 2 = 2 is a tie
+    assert result.p_value == 1.0
+    assert result.median_log_ratio == pytest.approx(np.median(np.log([0.5, 1.0, 2.0])))
+    with pytest.raises(ValueError, match="one error per query"):
+        compare_paired(a, b[:3])
