@@ -47,7 +47,8 @@ def test_every_stage_knob_has_one_help_line_and_the_build_names_them_stage_dot_k
             assert text and "\n" not in text, (cls.__name__, field.name)
     assert [name for name, _ in knobs(BuildConfig)] == [
         "method", "split.beta", "aggregate.tau", "aggregate.backend", "select.anchors", "select.k", "select.seed",
-        "register.extractor", "register.sample_at", "register.precision", "register.max_size",
+        "register.extractor", "register.sample_at", "register.precision", "register.feature_backend",
+        "register.max_size",
         "refine_points.enabled", "refine_points.views", "refine_points.radius", "refine_points.min_score",
         "refine_points.min_views", "refine_points.max_residual", "refine_points.move_scale",
         "refine_points.memory_mb", "refine_points.spill_mb", "allow_misaligned", "allow_large_gaussians"]
@@ -89,7 +90,8 @@ def test_to_dict_is_the_nested_build_json_config_and_from_dict_reads_it_back():
     assert plug.to_dict() == {
         "method": "plug", "split": {"beta": 1.4}, "aggregate": {"tau": 0.1, "backend": "auto"},
         "select": {"anchors": 16384, "k": 32, "seed": 0},
-        "register": {"extractor": "disk", "sample_at": "auto", "precision": "auto", "max_size": 640},
+        "register": {"extractor": "disk", "sample_at": "auto", "precision": "auto", "feature_backend": "torch",
+                     "max_size": 640},
         "refine_points": {"enabled": None, "views": 8, "radius": 3, "min_score": 0.75, "min_views": 3,
                           "max_residual": 1.0, "move_scale": 3.0, "memory_mb": 2048, "spill_mb": 16384},
         "allow_misaligned": False, "allow_large_gaussians": False,

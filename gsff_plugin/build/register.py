@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputFileError, InvalidConfigError
-from ..features import DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
+from ..features import BACKENDS, DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
 from ..features.base import MIN_IMAGE_SIZE, sample_dense
 from ..progress import progress
 from ..settings import check_choice, check_integers
@@ -45,9 +45,9 @@ view's short side."""
 
 @dataclass(frozen=True)
 class RegisterSettings:
-    """The feature registration's settings: which extractor describes the views, in what arithmetic, at what
-    working resolution, and where each view's feature is sampled ("centre": the projection of the Gaussian's
-    centre, the map point; "argmax": the paper's pixel j*; module docstring)."""
+    """The feature registration's settings: which extractor describes the views, in what arithmetic, run by what
+    backend, at what working resolution, and where each view's feature is sampled ("centre": the projection of the
+    Gaussian's centre, the map point; "argmax": the paper's pixel j*; module docstring)."""
 
     extractor: str = field(default=DEFAULT_EXTRACTOR, metadata={
         "help": "feature extractor (gsff_plugin.features)", "choices": available_extractors})
@@ -59,6 +59,11 @@ class RegisterSettings:
         "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 where the extractor offers it on a "
                 "CPU with AMX, DISK; else float32)",
         "choices": PRECISIONS})
+    feature_backend: str = field(default="torch", metadata={
+        "help": "what runs the feature network: torch, onnxruntime (DISK's ONNX export on the CPU in float32; pip "
+                "install onnxruntime onnx; the export is cached in $GSFF_CACHE_DIR or the user's cache folder), or "
+                "auto (onnxruntime where it runs and is installed, else torch; docs/THROUGHPUT.md)",
+        "choices": BACKENDS})
     max_size: int = field(default=640, metadata={"help": "longest image edge of the working resolution, px"})
 
     def __post_init__(self) -> None:
@@ -66,6 +71,7 @@ class RegisterSettings:
             raise InvalidConfigError(f"extractor = {self.extractor!r} must be a non-empty name")
         check_choice(self, "sample_at", ("auto", *SAMPLE_AT))
         check_choice(self, "precision", PRECISIONS)
+        check_choice(self, "feature_backend", BACKENDS)
         check_integers(self, {"max_size": 1})
         if self.max_size < MIN_MAX_SIZE:
             raise InvalidConfigError(

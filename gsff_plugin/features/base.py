@@ -17,12 +17,17 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import ExtractorError
+from .onnx import onnxruntime_missing
 
 MIN_IMAGE_SIZE = 16
 """Smallest image side (pixels) an extractor accepts."""
 PRECISIONS = ("auto", "float32", "bfloat16")
 """Arithmetic of an extractor's network: "auto" is "bfloat16" where the extractor offers it and the device is a
 CPU with AMX tiles (``fast_bfloat16_cpu``), else "float32". Outputs are float32 either way."""
+BACKENDS = ("torch", "onnxruntime", "auto")
+"""What runs an extractor's network: "torch" (the reference, and the only one on a GPU); "onnxruntime" (its ONNX
+export run by ONNX Runtime on the CPU, float32, where the extractor offers it: ``features.onnx``); "auto" is
+"onnxruntime" where that is offered, installed, the device a CPU and the precision float32, else "torch"."""
 
 
 def fast_bfloat16_cpu() -> bool:
@@ -59,17 +64,42 @@ class Extractor(ABC):
     Subclasses set ``name`` (the registry name) and ``dim`` (descriptor length) and implement the two methods;
     ``has_dense_descriptors`` says whether ``detect(..., with_dense=True)`` fills ``Keypoints.dense``;
     ``precisions`` lists the arithmetics the subclass runs (``PRECISIONS`` but "auto"); ``precision`` is the one
-    chosen for this instance.
+    chosen for this instance; ``backends`` the runtimes it runs on (``BACKENDS`` but "auto"), ``backend`` the one
+    in use (``use_backend``; "torch" until then).
     """
 
     name: str
     dim: int
     has_dense_descriptors: bool = False
     precisions: tuple[str, ...] = ("float32",)
+    backends: tuple[str, ...] = ("torch",)
 
     def __init__(self, device: torch.device, precision: str = "auto") -> None:
         self.device = torch.device(device)
         self.precision = self._resolve_precision(precision)
+        self.backend = "torch"
+
+    def use_backend(self, backend: str) -> None:
+        """Run the network on ``backend`` (``BACKENDS``) from now on; ``backend`` then names the one that runs:
+        "auto" ends on "torch" where ONNX Runtime is not offered, and both end on "torch" where it is not
+        installed (``onnx.onnxruntime_missing`` warns once). "onnxruntime" where not offered is an
+        ExtractorError."""
+        if backend not in BACKENDS:
+            raise ExtractorError(f"feature backend {backend!r} is unknown; use one of {', '.join(BACKENDS)}")
+        offered = "onnxruntime" in self.backends and self.device.type == "cpu" and self.precision == "float32"
+        if backend == "onnxruntime" and not offered:
+            raise ExtractorError(
+                f"feature backend onnxruntime runs DISK on the CPU in float32 only, not {self.name} on "
+                f"{self.device} in {self.precision}; use feature backend torch or auto"
+            )
+        if backend == "torch" or not offered or onnxruntime_missing():
+            return
+        self._use_onnxruntime()
+        self.backend = "onnxruntime"
+
+    def _use_onnxruntime(self) -> None:
+        """Swap the network for its ONNX Runtime sessions (subclasses with "onnxruntime" in ``backends``)."""
+        raise NotImplementedError
 
     def _resolve_precision(self, precision: str) -> str:
         if precision not in PRECISIONS:
@@ -105,7 +135,7 @@ class Extractor(ABC):
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(name={self.name!r}, dim={self.dim}, device={str(self.device)!r}, "
-                f"precision={self.precision!r})")
+                f"precision={self.precision!r}, backend={self.backend!r})")
 
     def _batch(self, image: torch.Tensor) -> torch.Tensor:
         """``(1, 3, H, W)`` float32 on the extractor's device, after checking shape and size."""

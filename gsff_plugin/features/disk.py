@@ -15,6 +15,10 @@ channels in, 128 descriptor channels and the heatmap out, most of float32's work
 and at the keypoints for their descriptors, and in bfloat16 a copy of the U-Net whose norms and upsampling stay
 in bfloat16 (``_adapt_to_bfloat16``); docs/THROUGHPUT.md has the speed. The dense map is kornia's network as
 it is (its first convolution in float32).
+
+Backend "onnxruntime" (float32 on the CPU) runs the same two networks, the U-Net to the head's output and the
+U-Net to the head's input plus the heatmap (``_Network``), as ONNX exports (``features.onnx``); keypoint
+selection, the descriptors at the keypoints and the normalisation stay in torch.
 """
 
 from __future__ import annotations
@@ -25,12 +29,19 @@ import torch
 import torch.nn.functional as F
 
 from .base import Extractor, Keypoints, packaged_weights, sample_dense, sort_by_score
+from .onnx import OnnxNetwork, cached_export
 from .registry import register_extractor
 
 WEIGHTS = "disk-depth-save.pth"
 NMS_WINDOW = 5
 DETECTION_THRESHOLD = 0.0
 PAD_MULTIPLE = 16
+
+
+def _pad(batch: torch.Tensor) -> torch.Tensor:
+    """``batch (1, 3, H, W)`` zero-padded at the bottom and right to multiples of ``PAD_MULTIPLE``."""
+    height, width = batch.shape[-2:]
+    return F.pad(batch, (0, -width % PAD_MULTIPLE, 0, -height % PAD_MULTIPLE))
 
 
 class _Float32(torch.nn.Module):
@@ -85,6 +96,44 @@ class _Upsample(torch.nn.Module):
             return F.interpolate(inputs, scale_factor=2, mode="bilinear", align_corners=False)
 
 
+def _trunk(unet: torch.nn.Module, padded: torch.Tensor) -> torch.Tensor:
+    """The last convolution's input ``(1, C, H, W)`` for ``padded (1, 3, H, W)`` (H, W multiples of 16):
+    kornia's U-Net forward but for its head."""
+    *inner, last = unet.path_up
+    levels = [padded]
+    for block in unet.path_down:
+        levels.append(block(levels[-1]))
+    skips = levels[-2::-1]
+    features = levels[-1]
+    for block, skip in zip(inner, skips[:len(inner)], strict=True):
+        features = block(features, skip)
+    features = torch.cat([last.upsample(features), skips[len(inner)]], dim=1)
+    for layer in list(last.conv)[:-1]:  # its norm and gate: the head is its last layer
+        features = layer(features)
+    return features
+
+
+def _heatmap(head: torch.nn.Conv2d, dim: int, features: torch.Tensor) -> torch.Tensor:
+    """The heatmap ``(1, 1, H, W)``: the head's last output channel (after its ``dim`` descriptor channels) of
+    ``features (1, C, H, W)``, the head's input."""
+    return F.conv2d(features, head.weight[dim:], head.bias[dim:], padding=head.kernel_size[0] // 2)
+
+
+class _Network(torch.nn.Module):
+    """DISK's network of ``padded (1, 3, H, W)`` (H, W multiples of 16) as the ONNX backend runs it: the head's
+    output ``(1, D + 1, H, W)`` (descriptor channels, then the heatmap's), or with ``sparse`` the head's input
+    ``(1, C, H, W)`` and the heatmap ``(1, 1, H, W)``."""
+
+    def __init__(self, unet: torch.nn.Module, dim: int, sparse: bool) -> None:
+        super().__init__()
+        self.unet, self.dim, self.sparse = unet, dim, sparse
+
+    def forward(self, padded: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        features = _trunk(self.unet, padded)
+        head = self.unet.path_up[-1].conv[-1]
+        return (features, _heatmap(head, self.dim, features)) if self.sparse else head(features)
+
+
 @register_extractor("disk")
 class DiskExtractor(Extractor):
     """DISK with 128-D descriptors; ``detect`` keeps the ``num_keypoints`` strongest heatmap maxima."""
@@ -93,6 +142,7 @@ class DiskExtractor(Extractor):
     dim = 128
     has_dense_descriptors = True
     precisions = ("float32", "bfloat16")
+    backends = ("torch", "onnxruntime")
 
     def __init__(self, device: torch.device, precision: str = "auto") -> None:
         super().__init__(device, precision)
@@ -113,6 +163,15 @@ class DiskExtractor(Extractor):
         self.sparse_unet.eval().to(self.device)
         self.head = self.model.unet.path_up[-1].conv[-1]
         """The last convolution: ``dim`` descriptor channels, then the heatmap's one (shared by both U-Nets)."""
+        self.onnx: dict[str, OnnxNetwork] = {}
+        """Under backend "onnxruntime": the sessions of ``_Network``'s "dense" and "sparse" graphs."""
+
+    def _use_onnxruntime(self) -> None:
+        example = torch.zeros(1, 3, 4 * PAD_MULTIPLE, 6 * PAD_MULTIPLE)
+        for graph, outputs in (("dense", ("head",)), ("sparse", ("features", "heatmap"))):
+            network = _Network(self.model.unet, self.dim, sparse=graph == "sparse").eval()
+            path = cached_export(network, example, f"disk-{graph}", packaged_weights(WEIGHTS), outputs)
+            self.onnx[graph] = OnnxNetwork(path)
 
     @staticmethod
     def _adapt_to_bfloat16(unet: torch.nn.Module) -> torch.nn.Module:
@@ -140,32 +199,35 @@ class DiskExtractor(Extractor):
         """The last convolution's input ``(1, C, H', W')`` for ``batch (1, 3, H, W)``, padded to 16s inside
         (``H' >= H``), by ``unet`` (``model.unet`` or ``sparse_unet``; channels last under bfloat16): the
         U-Net's forward but for its head."""
-        height, width = batch.shape[-2:]
-        padded = F.pad(batch, (0, -width % PAD_MULTIPLE, 0, -height % PAD_MULTIPLE))
-        *inner, last = unet.path_up
         with self._autocast():
+            padded = _pad(batch)
             if self.precision == "bfloat16":
                 padded = padded.contiguous(memory_format=torch.channels_last)
-            levels = [padded]
-            for block in unet.path_down:
-                levels.append(block(levels[-1]))
-            skips = levels[-2::-1]
-            features = levels[-1]
-            for block, skip in zip(inner, skips[:len(inner)], strict=True):
-                features = block(features, skip)
-            features = torch.cat([last.upsample(features), skips[len(inner)]], dim=1)
-            for layer in list(last.conv)[:-1]:  # its norm and gate: the head is its last layer
-                features = layer(features)
-        return features
+            return _trunk(unet, padded)
 
     def _dense(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Heatmap ``(1, 1, H, W)`` and raw descriptors ``(1, D, H, W)`` float32 of ``batch (1, 3, H, W)``
         (channels last in memory under bfloat16)."""
         height, width = batch.shape[-2:]
-        features = self._head_input(batch, self.model.unet)
-        with self._autocast():
-            outputs = self.head(features)[..., :height, :width].float()
+        if self.onnx:
+            outputs = self.onnx["dense"](_pad(batch))[0].to(self.device)[..., :height, :width]
+        else:
+            features = self._head_input(batch, self.model.unet)
+            with self._autocast():
+                outputs = self.head(features)[..., :height, :width].float()
         return outputs[:, self.dim:], outputs[:, :self.dim]
+
+    def _sparse(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The head's input ``(1, C, H', W')`` (padded to 16s inside) and the heatmap ``(1, 1, H, W)`` float32 of
+        ``batch (1, 3, H, W)``, by ``sparse_unet``."""
+        height, width = batch.shape[-2:]
+        if self.onnx:
+            features, heatmap = (output.to(self.device) for output in self.onnx["sparse"](_pad(batch)))
+        else:
+            features = self._head_input(batch, self.sparse_unet)
+            with self._autocast():
+                heatmap = _heatmap(self.head, self.dim, features)
+        return features, heatmap[..., :height, :width].float()
 
     def dense_descriptors(self, image: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
@@ -187,11 +249,7 @@ class DiskExtractor(Extractor):
             if with_dense:
                 heatmap, descriptors = self._dense(batch)
             else:
-                features = self._head_input(batch, self.sparse_unet)
-                with self._autocast():
-                    heatmap = F.conv2d(features, self.head.weight[self.dim:], self.head.bias[self.dim:],
-                                       padding=self.head.kernel_size[0] // 2)
-                heatmap = heatmap[..., :height, :width].float()
+                features, heatmap = self._sparse(batch)
             keypoints = heatmap_to_keypoints(
                 heatmap, n=count, window_size=NMS_WINDOW, score_threshold=DETECTION_THRESHOLD
             )[0]

@@ -1,7 +1,9 @@
-"""The extractor registry: names -> factories, and the loaded models (one per name, device and arithmetic).
+"""The extractor registry: names -> factories, and the loaded models (one per name, device, arithmetic and
+backend).
 
 ``register_extractor("name")`` registers a factory ``factory(device: torch.device, precision: str) -> Extractor``
-(``precision``: one of ``base.PRECISIONS``); ``get_extractor`` makes the extractor once and keeps it.
+(``precision``: one of ``base.PRECISIONS``); ``get_extractor`` makes the extractor once, puts it on its backend
+(``Extractor.use_backend``) and keeps it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ DEFAULT_EXTRACTOR = "disk"
 """The extractor whose maps localize real photos best (docs/FEATURES.md has the comparison)."""
 
 _FACTORIES: dict[str, Callable[[torch.device, str], Extractor]] = {}
-_CACHE: dict[tuple[str, str, str], Extractor] = {}
+_CACHE: dict[tuple[str, str, str, str], Extractor] = {}
 _LOCK = threading.Lock()
 
 
@@ -50,21 +52,25 @@ def _resolve_device(device: str | torch.device) -> torch.device:
     return device
 
 
-def get_extractor(name: str, device: str | torch.device = "cpu", precision: str = "float32") -> Extractor:
+def get_extractor(name: str, device: str | torch.device = "cpu", precision: str = "float32",
+                  backend: str = "torch") -> Extractor:
     """The extractor registered as ``name`` on ``device`` ("cpu", "cuda", "cuda:1" or "auto") in ``precision``
-    (``PRECISIONS``; "auto": bfloat16 where the extractor offers it on an AMX CPU), loaded once."""
+    (``PRECISIONS``; "auto": bfloat16 where the extractor offers it on an AMX CPU), its network run by ``backend``
+    (``BACKENDS``; ``Extractor.use_backend``), loaded once."""
     if name not in _FACTORIES:
         raise ExtractorError(
             f"unknown feature extractor {name!r}; available: {', '.join(available_extractors())} "
             "(pass one of these, e.g. --extractor " + DEFAULT_EXTRACTOR + ")"
         )
     device = _resolve_device(device)
-    key = (name, str(device), precision)
+    key = (name, str(device), precision, backend)
     with _LOCK:
         if key not in _CACHE:
             extractor = _FACTORIES[name](device, precision)
-            # one model per arithmetic: "auto" shares the model of the precision it resolved to
-            _CACHE[key] = _CACHE.setdefault((name, str(device), extractor.precision), extractor)
+            extractor.use_backend(backend)
+            # one model per arithmetic and backend: "auto" shares the model of the one it resolved to
+            resolved = (name, str(device), extractor.precision, extractor.backend)
+            _CACHE[key] = _CACHE.setdefault(resolved, extractor)
         return _CACHE[key]
 
 

@@ -116,9 +116,9 @@ def map_from_selection(
         else:
             descriptors = register_descriptors_on(
                 executor, sets, views, extractor.name, sample_at, means, device=worker_device,
-                precision=extractor.precision, cache=caches[0] if caches else None,
+                precision=extractor.precision, backend=extractor.backend, cache=caches[0] if caches else None,
             )
-            fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision)
+            fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision, extractor.backend)
         registration_seconds = time.perf_counter() - clock
         timings = {**selection.timings, "registration": registration_seconds}
         stats = {}
@@ -219,7 +219,8 @@ def build_map(
     )
     label = selector or ("SplitGS-Loc" if config.method == "split" else "PlugGS-Loc")
     logger.info("building a %s map with these settings:\n%s", label, config)
-    extractor = get_extractor(config.register.extractor, device, config.register.precision)
+    extractor = get_extractor(config.register.extractor, device, config.register.precision,
+                              config.register.feature_backend)
     executor = executor or make_executor(run)
     input_seconds = time.perf_counter() - start
 
@@ -231,7 +232,8 @@ def build_map(
             aggregate=Aggregator(executor, worker_device) if executor is not None else None,
         )
     refine = config.refine_points if config.refine_points.runs(extractor.has_dense_descriptors) else None
-    ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision})
+    ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision,
+                          "register.feature_backend": extractor.backend})
     recorded = {**ran.to_dict(), "selector": selector, "device": device}
     note = small_map_note(selection.counts, config) if selector is None else None
     if note and len(selection.gaussians) < MIN_MAP_POINTS:  # known before registration, the heavy part

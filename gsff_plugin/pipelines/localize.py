@@ -181,7 +181,7 @@ def _check_map(gsff_map: GSFFMap, map_dir: Path, config: LocalizerConfig, device
     warn once of a map whose build recorded likely misaligned Gaussians."""
     if len(gsff_map) == 0:
         raise MapFormatError(f"{map_dir}: the map holds no points; rebuild it (gsff build)")
-    extractor = get_extractor(gsff_map.extractor, device, config.precision)
+    extractor = get_extractor(gsff_map.extractor, device, config.precision, config.feature_backend)
     if extractor.dim != gsff_map.descriptor_dim:
         raise MapFormatError(
             f"{map_dir}: the map's descriptors are {gsff_map.descriptor_dim}-D but its extractor "

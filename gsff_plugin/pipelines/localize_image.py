@@ -91,7 +91,7 @@ def localize_image(
     if problem:
         raise UnsupportedCameraError(f"query {name or 'image'}: {problem}")
     image = query_image(image)
-    extractor = get_extractor(gsff_map.extractor, device, config.precision)
+    extractor = get_extractor(gsff_map.extractor, device, config.precision, config.feature_backend)
     image, camera = _resize_to_map(image, camera, gsff_map.max_size)
 
     start = time.perf_counter()
@@ -107,7 +107,7 @@ def localize_image(
     result = LocalizationResult(
         name=name, success=False, cam_from_world=None, num_keypoints=len(keypoints.points),
         num_matches=len(matches.query_idx), num_many_to_one=many_to_one_count(matches.map_idx),
-        extract_ms=extract_ms, match_ms=match_ms, precision=extractor.precision,
+        extract_ms=extract_ms, match_ms=match_ms, precision=extractor.precision, feature_backend=extractor.backend,
     )
     if result.num_matches < MIN_MATCHES:
         result.reason = f"too few matches ({result.num_matches} < {MIN_MATCHES})"

@@ -77,6 +77,7 @@ class RegistrationJob:
     means: torch.Tensor | None
     device: str
     precision: str = "float32"
+    backend: str = "torch"
     pairs: Pairs | None = None
     radius: int = 0
 
@@ -86,7 +87,7 @@ def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorS
     ``job.pairs`` also the windows of the pairs whose view is in ``view_ids`` (features sampled from the dense maps,
     as ``registration.descriptor_sums`` does with a ``dense_fn``)."""
     device = resolve_device(job.device)
-    extractor = get_extractor(job.extractor, device, job.precision)
+    extractor = get_extractor(job.extractor, device, job.precision, job.backend)
     cache = None if job.pairs is None else WindowCache(job.pairs, job.views, job.radius, extractor.dim)
     parts = []
     sums = descriptor_sums(
@@ -101,13 +102,15 @@ def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorS
 
 def register_descriptors_on(executor: Executor, weight_sets: WeightSets, views: Sequence[View], extractor: str,
                             sample_at: str, means: torch.Tensor | None, device: str = "auto",
-                            precision: str = "float32", cache: WindowCache | None = None) -> torch.Tensor:
+                            precision: str = "float32", backend: str = "torch",
+                            cache: WindowCache | None = None) -> torch.Tensor:
     """``registration.register_descriptors`` run on ``executor``: (M, D) descriptors on the weight sets' device;
-    ``precision``: the extractor's arithmetic (``features.PRECISIONS``). With ``cache`` (the first window cache of
+    ``precision``: the extractor's arithmetic (``features.PRECISIONS``), ``backend`` what runs its network
+    (``features.BACKENDS``). With ``cache`` (the first window cache of
     the point refinement; needs ``means``) the tasks' windows are written into it as they come and the result is
     the un-normalised sums; their partials are merged on the driver, ``FAN_IN`` at a time."""
     job = RegistrationJob(weight_sets.to("cpu"), list(views), extractor, sample_at,
-                          None if means is None else means.cpu(), device, precision,
+                          None if means is None else means.cpu(), device, precision, backend,
                           None if cache is None else cache.pairs.to("cpu"), 0 if cache is None else cache.radius)
     chunks = view_chunks(len(views), executor.slots)
     if cache is None:
@@ -134,12 +137,13 @@ class WindowJob:
     extractor: str
     device: str
     precision: str
+    backend: str = "torch"
 
 
 def window_chunk(job: WindowJob, view_ids: Sequence[int]) -> WindowPart:
     """The windows of the job's pairs in the views ``view_ids`` (``WindowCache.gather``, ``join``), on the CPU."""
     device = resolve_device(job.device)
-    extractor = get_extractor(job.extractor, device, job.precision)
+    extractor = get_extractor(job.extractor, device, job.precision, job.backend)
     cache = WindowCache(job.pairs, job.views, job.radius, extractor.dim)
     return cache.join([cache.gather(v, extractor.dense_descriptors(load_image(job.views[v]).to(device)))
                        for v in view_ids])
@@ -154,12 +158,13 @@ class WindowFiller:
     extractor: str
     device: str = "auto"
     precision: str = "float32"
+    backend: str = "torch"
 
     def __call__(self, cache: WindowCache, desc: str) -> None:
         needed = cache.needed_views()
         chunks = [[needed[i] for i in chunk] for chunk in view_chunks(len(needed), self.executor.slots)]
         logger.info("%s: %d views in %d tasks", desc, len(needed), len(chunks))
         job = WindowJob(cache.pairs.to("cpu"), list(cache.views), cache.radius, self.extractor, self.device,
-                        self.precision)
+                        self.precision, self.backend)
         for part in self.executor.imap(window_chunk, chunks, job):
             cache.write(part)

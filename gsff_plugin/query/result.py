@@ -20,7 +20,7 @@ class LocalizationResult:
     and ``refine_shift`` (camera-centre move per median inlier depth) compare the refined pose with the first one
     (0 without refinement); ``doubts`` lists the gate's failed tests (reason ``gate.LOW_CONFIDENCE``); the
     ``*_ms`` fields are wall-clock milliseconds of each stage; ``precision`` the extractor arithmetic that ran
-    ("float32" or "bfloat16").
+    ("float32" or "bfloat16"), ``feature_backend`` what ran its network ("torch" or "onnxruntime").
     """
 
     name: str
@@ -42,6 +42,7 @@ class LocalizationResult:
     pnp_ms: float = 0.0
     refine_ms: float = 0.0
     precision: str = ""
+    feature_backend: str = ""
 
     def stats(self) -> dict:
         """The JSON-lines record: every field but the pose."""
