@@ -130,6 +130,7 @@ def test_the_export_is_keyed_by_the_weight_file(tmp_path, monkeypatch):
     assert second != first and exports.calls == 2
     assert sorted(path.name for path in (tmp_path / "cache").iterdir()) == sorted([first.name, second.name])
     assert onnx.export_key(weights, "probe") != onnx.export_key(weights, "other")
+    assert onnx.export_key(weights, "probe", "code") != onnx.export_key(weights, "probe", "changed code")
     # the export runs the module: another shape than the example's gives the module's own output
     image = torch.rand(1, 3, 20, 36)
     (output,) = onnx.OnnxNetwork(second)(image)

@@ -120,9 +120,9 @@ def _heatmap(head: torch.nn.Conv2d, dim: int, features: torch.Tensor) -> torch.T
 
 
 class _Network(torch.nn.Module):
-    """DISK's network of ``padded (1, 3, H, W)`` (H, W multiples of 16) as the ONNX backend runs it: the head's
-    output ``(1, D + 1, H, W)`` (descriptor channels, then the heatmap's), or with ``sparse`` the head's input
-    ``(1, C, H, W)`` and the heatmap ``(1, 1, H, W)``."""
+    """DISK's network of ``padded (1, 3, H, W)`` (H, W multiples of 16) as the ONNX backend runs it: the heatmap
+    ``(1, 1, H, W)`` and the L2-normalised descriptors channels last ``(1, H, W, D)``, or with ``sparse`` the
+    head's input ``(1, C, H, W)`` and the heatmap."""
 
     def __init__(self, unet: torch.nn.Module, dim: int, sparse: bool) -> None:
         super().__init__()
@@ -131,7 +131,10 @@ class _Network(torch.nn.Module):
     def forward(self, padded: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         features = _trunk(self.unet, padded)
         head = self.unet.path_up[-1].conv[-1]
-        return (features, _heatmap(head, self.dim, features)) if self.sparse else head(features)
+        if self.sparse:
+            return features, _heatmap(head, self.dim, features)
+        outputs = head(features)
+        return outputs[:, self.dim:], F.normalize(outputs[:, :self.dim], dim=1).permute(0, 2, 3, 1)
 
 
 @register_extractor("disk")
@@ -168,7 +171,7 @@ class DiskExtractor(Extractor):
 
     def _use_onnxruntime(self) -> None:
         example = torch.zeros(1, 3, 4 * PAD_MULTIPLE, 6 * PAD_MULTIPLE)
-        for graph, outputs in (("dense", ("head",)), ("sparse", ("features", "heatmap"))):
+        for graph, outputs in (("dense", ("heatmap", "dense")), ("sparse", ("features", "heatmap"))):
             network = _Network(self.model.unet, self.dim, sparse=graph == "sparse").eval()
             path = cached_export(network, example, f"disk-{graph}", packaged_weights(WEIGHTS), outputs)
             self.onnx[graph] = OnnxNetwork(path)
@@ -207,14 +210,14 @@ class DiskExtractor(Extractor):
 
     def _dense(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Heatmap ``(1, 1, H, W)`` and raw descriptors ``(1, D, H, W)`` float32 of ``batch (1, 3, H, W)``
-        (channels last in memory under bfloat16)."""
+        (channels last in memory under bfloat16; under onnxruntime L2-normalised already, and channels last)."""
         height, width = batch.shape[-2:]
         if self.onnx:
-            outputs = self.onnx["dense"](_pad(batch))[0].to(self.device)[..., :height, :width]
-        else:
-            features = self._head_input(batch, self.model.unet)
-            with self._autocast():
-                outputs = self.head(features)[..., :height, :width].float()
+            heatmap, dense = self.onnx["dense"](_pad(batch))
+            return heatmap[..., :height, :width], dense[:, :height, :width].permute(0, 3, 1, 2)
+        features = self._head_input(batch, self.model.unet)
+        with self._autocast():
+            outputs = self.head(features)[..., :height, :width].float()
         return outputs[:, self.dim:], outputs[:, :self.dim]
 
     def _sparse(self, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -222,7 +225,7 @@ class DiskExtractor(Extractor):
         ``batch (1, 3, H, W)``, by ``sparse_unet``."""
         height, width = batch.shape[-2:]
         if self.onnx:
-            features, heatmap = (output.to(self.device) for output in self.onnx["sparse"](_pad(batch)))
+            features, heatmap = self.onnx["sparse"](_pad(batch))
         else:
             features = self._head_input(batch, self.sparse_unet)
             with self._autocast():
@@ -231,7 +234,8 @@ class DiskExtractor(Extractor):
 
     def dense_descriptors(self, image: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
-            return F.normalize(self._dense(self._batch(image))[1][0], dim=0).float()
+            descriptors = self._dense(self._batch(image))[1][0]
+            return descriptors if self.onnx else F.normalize(descriptors, dim=0).float()
 
     def describe(self, image: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         return sample_dense(self.dense_descriptors(image), points)
@@ -258,7 +262,10 @@ class DiskExtractor(Extractor):
                 found = descriptors[0][:, rows, columns].T
                 # Channels last costs about 150 ms at 640x480 on 2 cores in float32 (none in bfloat16, whose map
                 # is channels last already): only when asked for.
-                dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous()
+                if self.onnx:  # normalised and channels last by the runtime
+                    dense = descriptors[0].permute(1, 2, 0).contiguous()
+                else:
+                    dense = F.normalize(descriptors[0], dim=0).float().permute(1, 2, 0).contiguous()
             else:
                 found, dense = self._descriptors_at(features, rows, columns), None
         points = keypoints.xys.float() + 0.5

@@ -1,8 +1,9 @@
 """An extractor network exported to ONNX once, cached on disk, and run by ONNX Runtime on the CPU.
 
 The export (``torch.onnx.export``, float32, opset ``OPSET``) is keyed by the weight file's SHA-256, the opset,
-the input shape policy (``SHAPE_POLICY``), the graph's name and the versions of this package and of torch: a
-changed weight file or package makes a new file, an unchanged one is reused. Exports live in ``cache_folder()``
+the input shape policy (``SHAPE_POLICY``), the graph's name, the source of the module that defines the exported
+network and the versions of this package and of torch: a changed weight file, network code or package makes a
+new file, an unchanged one is reused. Exports live in ``cache_folder()``
 (``$GSFF_CACHE_DIR/onnx``, else the user's cache dir ``$XDG_CACHE_HOME/gsff-plugin/onnx``, else
 ``~/.cache/gsff-plugin/onnx``), written under a temporary name and renamed into place, so concurrent processes
 and interrupted exports never leave half a file. Nothing is downloaded.
@@ -16,6 +17,7 @@ and refinement.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import io
 import json
 import os
@@ -65,11 +67,12 @@ def cache_folder() -> Path:
     return Path(base) / "gsff-plugin" / "onnx"
 
 
-def export_key(weights: Path, graph: str) -> str:
-    """Hex SHA-256 of what an export depends on: ``weights``' bytes, ``graph`` (the network's name), the opset,
-    the shape policy and the package and torch versions."""
+def export_key(weights: Path, graph: str, code: str = "") -> str:
+    """Hex SHA-256 of what an export depends on: ``weights``' bytes, ``graph`` (the network's name), ``code``
+    (the network's source), the opset, the shape policy and the package and torch versions."""
     parts = {"weights": hashlib.sha256(Path(weights).read_bytes()).hexdigest(), "graph": graph, "opset": OPSET,
-             "shapes": SHAPE_POLICY, "package": __version__, "torch": torch.__version__}
+             "shapes": SHAPE_POLICY, "package": __version__, "torch": torch.__version__,
+             "code": hashlib.sha256(code.encode()).hexdigest()}
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
 
 
@@ -77,9 +80,10 @@ def cached_export(module: torch.nn.Module, example: torch.Tensor, graph: str, we
                   outputs: tuple[str, ...], folder: Path | None = None) -> Path:
     """The ONNX file of float32 ``module`` (input ``image``: ``example``'s ``(1, 3, H, W)``, H and W dynamic;
     ``outputs`` named in order) under ``folder`` (default ``cache_folder()``), exported when its key
-    (``export_key``) has none yet."""
+    (``export_key``, with the source of the module that defines ``module``'s class) has none yet."""
     folder = cache_folder() if folder is None else Path(folder)
-    path = folder / f"{graph}-{export_key(weights, graph)[:20]}.onnx"
+    code = inspect.getsource(inspect.getmodule(type(module)))
+    path = folder / f"{graph}-{export_key(weights, graph, code)[:20]}.onnx"
     with _LOCK:
         if path.is_file():
             return path
