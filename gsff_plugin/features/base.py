@@ -90,7 +90,8 @@ class Extractor(ABC):
         if backend == "onnxruntime" and not offered:
             raise ExtractorError(
                 f"feature backend onnxruntime runs DISK on the CPU in float32 only, not {self.name} on "
-                f"{self.device} in {self.precision}; use feature backend torch or auto"
+                f"{self.device} in {self.precision}; use feature backend torch or auto (or precision float32 on "
+                "the CPU)"
             )
         if backend == "torch" or not offered or onnxruntime_missing():
             return
