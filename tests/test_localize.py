@@ -86,6 +86,23 @@ def test_queries_localize_within_5cm_5deg(scene, geometric_map):
         assert 0 <= result.num_many_to_one <= result.num_matches
 
 
+def test_the_onnxruntime_backend_gives_torch_poses_and_says_it_ran(scene, geometric_map, tmp_path, monkeypatch):
+    pytest.importorskip("onnxruntime", reason="onnxruntime is not installed (pip install -e '.[dev]')")
+    pytest.importorskip("onnx", reason="onnx is not installed (pip install -e '.[dev]')")
+    monkeypatch.setenv("GSFF_CACHE_DIR", str(tmp_path))
+    runtime = LocalizerConfig(feature_backend="onnxruntime")
+    for view, image in zip(scene.query_views, scene.query_images, strict=True):
+        reference = localize_image(geometric_map, image, pinhole_camera(view), name=view.name)
+        result = localize_image(geometric_map, image, pinhole_camera(view), runtime, name=view.name)
+        assert (reference.feature_backend, result.feature_backend) == ("torch", "onnxruntime")
+        assert result.stats()["feature_backend"] == "onnxruntime" and result.success, result.reason
+        t_err, r_err = errors_of(view, result)
+        assert t_err < 0.05 and r_err < 5.0, (view.name, t_err, r_err)
+        # float32 rounding moves RANSAC's and the refinement's choices a little, not the pose
+        change = compute_errors({view.name: reference.cam_from_world}, {view.name: result.cam_from_world})
+        assert change.t_err[0] < 0.01 and change.r_err[0] < 0.25, (view.name, change.t_err, change.r_err)
+
+
 def rotation_about(axis, degrees: float) -> np.ndarray:
     """Rodrigues' formula: rotation by ``degrees`` about the unit ``axis``."""
     axis = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
