@@ -138,6 +138,16 @@ def test_the_export_is_keyed_by_the_weight_file(tmp_path, monkeypatch):
         assert torch.allclose(output, module(image), atol=1e-5)
 
 
+def test_a_cache_folder_that_cannot_be_written_is_one_error_naming_the_setting(tmp_path):
+    weights = tmp_path / "weights.pth"
+    weights.write_bytes(b"weights")
+    blocked = tmp_path / "a file"
+    blocked.write_text("not a folder")
+    module = torch.nn.Conv2d(3, 2, 3, padding=1).eval()
+    with pytest.raises(ExtractorError, match="cannot write the ONNX export to .*a file.*set GSFF_CACHE_DIR"):
+        onnx.cached_export(module, torch.zeros(1, 3, 8, 8), "probe", weights, ("out",), blocked)
+
+
 class Stub(Extractor):
     name, dim = "stub", 4
 

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from .. import __version__, logger
+from ..errors import ExtractorError
 
 OPSET = 17
 """ONNX opset of the exports."""
@@ -80,24 +81,31 @@ def cached_export(module: torch.nn.Module, example: torch.Tensor, graph: str, we
                   outputs: tuple[str, ...], folder: Path | None = None) -> Path:
     """The ONNX file of float32 ``module`` (input ``image``: ``example``'s ``(1, 3, H, W)``, H and W dynamic;
     ``outputs`` named in order) under ``folder`` (default ``cache_folder()``), exported when its key
-    (``export_key``, with the source of the module that defines ``module``'s class) has none yet."""
+    (``export_key``, with the source of the module that defines ``module``'s class) has none yet. A folder that
+    cannot be written is an ExtractorError naming ``CACHE_ENV``."""
     folder = cache_folder() if folder is None else Path(folder)
     code = inspect.getsource(inspect.getmodule(type(module)))
     path = folder / f"{graph}-{export_key(weights, graph, code)[:20]}.onnx"
     with _LOCK:
         if path.is_file():
             return path
-        folder.mkdir(parents=True, exist_ok=True)
         sizes = {2: "height", 3: "width"}
         buffer = io.BytesIO()
         torch.onnx.export(module, (example,), buffer, dynamo=False, opset_version=OPSET, input_names=["image"],
                           output_names=list(outputs), dynamic_axes={name: sizes for name in ("image", *outputs)})
         temporary = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp")
         try:
-            temporary.write_bytes(buffer.getvalue())
-            os.replace(temporary, path)
-        finally:
-            temporary.unlink(missing_ok=True)
+            folder.mkdir(parents=True, exist_ok=True)
+            try:
+                temporary.write_bytes(buffer.getvalue())
+                os.replace(temporary, path)
+            finally:
+                temporary.unlink(missing_ok=True)
+        except OSError as error:
+            raise ExtractorError(
+                f"cannot write the ONNX export to {folder} ({error}); set {CACHE_ENV} to a writable folder, or use "
+                "feature backend torch"
+            ) from error
         logger.info("exported the %s network to %s", graph, path)
     return path
 
