@@ -5,15 +5,18 @@ Layout (``FORMAT_VERSION`` 1), everything at the map's working resolution:
   index + 1, named as the view. Image keypoints are the argmax pixels (COLMAP convention) of the map points
   seen in that view, ordered by map row; points3D are the map points (ids = ``point_ids``, xyz, rgb) with one
   track element per observation.
-- ``descriptors.h5``: datasets ``point3D_ids (M,) int64``, ``xyz (M,3) float64``,
-  ``descriptors (M,D) float16``, ``scores (M,) float32``, ``parent_ids (M,) int64``,
-  ``rgb (M,3) uint8``; attrs ``format_version``, ``extractor``, ``max_size``.
+- ``descriptors.h5``: the points in the map's descriptor codec (``adapters.descriptors_file``): attrs
+  ``format_version``, ``extractor``, ``max_size``, ``codec`` (absent: ``float16``); for ``float16`` datasets
+  ``point3D_ids (M,) int64``, ``xyz (M,3) float64``, ``descriptors (M,D) float16``, ``scores (M,) float32``,
+  ``parent_ids (M,) int64``, ``rgb (M,3) uint8``; for ``pqN`` the codes, codebooks, float32 positions from a
+  float64 origin and narrowed, compressed ids, scores and colours.
 - ``features.h5`` (hloc layout): a group per image name (a '/' in a name nests groups) with ``keypoints (N,2)
   float32`` (hloc convention = COLMAP - 0.5), ``descriptors (D,N) float16`` (the map points' descriptors),
   ``scores (N,) float32`` (the observation weights), ``image_size (2,) int64`` (w, h). Keypoint i is the
   COLMAP image's point2D i.
-- ``build.json``: format and package versions, extractor, max_size, counts, map size, the views' source image
-  paths and sizes, and the map's ``config`` and ``stats`` (numpy values made JSON-native).
+- ``build.json``: format and package versions, extractor, max_size, descriptor codec, counts, map size, the views'
+  source image paths and sizes, and the map's ``config`` and ``stats`` (numpy values made JSON-native; a
+  codec's training in ``stats["descriptor_codec"]``).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from ..gsff_map import GSFFMap, Observations
 from ..views import View
 from .atomic import atomic_folder
 from .colmap import pose_matrix
+from .descriptors_file import read_descriptors, write_descriptors
 from .outputs import check_output
 
 FORMAT_VERSION = 1
@@ -100,19 +104,6 @@ def _build_reconstruction(
     return rec
 
 
-def _write_descriptors(path: Path, gsff_map: GSFFMap) -> None:
-    with h5py.File(path, "w") as f:
-        f.create_dataset("point3D_ids", data=gsff_map.point_ids)
-        f.create_dataset("xyz", data=gsff_map.xyz)
-        f.create_dataset("descriptors", data=gsff_map.descriptors.astype(np.float16))
-        f.create_dataset("scores", data=gsff_map.scores)
-        f.create_dataset("parent_ids", data=gsff_map.parent_ids)
-        f.create_dataset("rgb", data=gsff_map.rgb)
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["extractor"] = gsff_map.extractor
-        f.attrs["max_size"] = gsff_map.max_size
-
-
 def _write_features(path: Path, gsff_map: GSFFMap, view_entries: list) -> None:
     obs = gsff_map.observations
     rows = obs.point_rows
@@ -125,14 +116,16 @@ def _write_features(path: Path, gsff_map: GSFFMap, view_entries: list) -> None:
             group.create_dataset("image_size", data=np.array([view.width, view.height], dtype=np.int64))
 
 
-def _build_record(gsff_map: GSFFMap) -> dict:
+def build_record(gsff_map: GSFFMap) -> str:
+    """The text of ``gsff_map``'s ``build.json`` (layout in the module docstring)."""
     obs = gsff_map.observations
-    return {
+    record = {
         "format_version": FORMAT_VERSION,
         "package_version": __version__,
         "extractor": gsff_map.extractor,
         "max_size": gsff_map.max_size,
         "descriptor_dim": gsff_map.descriptor_dim,
+        "descriptor_codec": gsff_map.codec,
         "counts": {"points": len(gsff_map), "views": len(gsff_map.views), "observations": len(obs)},
         "map_size_mb": gsff_map.size_mb(),
         "mean_track_length": float(obs.counts.mean()) if len(gsff_map) else 0.0,
@@ -143,6 +136,7 @@ def _build_record(gsff_map: GSFFMap) -> dict:
         "config": gsff_map.config,
         "stats": gsff_map.stats,
     }
+    return json.dumps(record, indent=2, default=_json_default) + "\n"
 
 
 def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -> Path:
@@ -165,13 +159,13 @@ def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -
             "drop points whose weight set is empty before export"
         )
     check_output(out_dir, overwrite, marker=BUILD_FILE, kind="map folder")
-    record = json.dumps(_build_record(gsff_map), indent=2, default=_json_default) + "\n"
+    record = build_record(gsff_map)
     kp_index, view_entries = _keypoint_indices(obs, len(gsff_map.views))
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
         rec = _build_reconstruction(gsff_map, kp_index, view_entries)
         (tmp / SPARSE_DIR).mkdir()
         rec.write(tmp / SPARSE_DIR)
-        _write_descriptors(tmp / DESCRIPTORS_FILE, gsff_map)
+        write_descriptors(tmp / DESCRIPTORS_FILE, gsff_map, FORMAT_VERSION)
         _write_features(tmp / FEATURES_FILE, gsff_map, view_entries)
         (tmp / BUILD_FILE).write_text(record, encoding="utf-8")
     logger.info(
@@ -267,7 +261,8 @@ def _read_observations(
 
 
 def _check_agreement(folder: Path, record: dict, extractor: str, arrays: dict, rec: pycolmap.Reconstruction) -> None:
-    """descriptors.h5 against build.json (extractor, descriptor dimension, point count) and sparse/ (xyz)."""
+    """descriptors.h5 against build.json (extractor, descriptor dimension, point count) and sparse/ (xyz, to 1e-6 of
+    the scene's extent, at least 1e-6: a pqN codec's float32 offsets from the scene's centre keep 3e-8 of it)."""
     descriptors, xyz = arrays["descriptors"], np.asarray(arrays["xyz"], dtype=np.float64)
     facts = [
         ("extractor", extractor, record.get("extractor", extractor)),
@@ -283,7 +278,7 @@ def _check_agreement(folder: Path, record: dict, extractor: str, arrays: dict, r
             )
     ids = arrays["point3D_ids"].tolist()
     sparse_xyz = np.array([rec.points3D[i].xyz for i in ids], dtype=np.float64).reshape(-1, 3)
-    scale = max(1.0, float(np.abs(sparse_xyz).max(initial=0.0)))
+    scale = max(1.0, float(np.ptp(sparse_xyz, axis=0).max(initial=0.0))) if len(ids) else 1.0
     if len(ids) and xyz.shape == sparse_xyz.shape and np.abs(sparse_xyz - xyz).max() > 1e-6 * scale:
         worst = int(np.argmax(np.abs(sparse_xyz - xyz).max(axis=1)))
         raise MapFormatError(
@@ -295,8 +290,9 @@ def _check_agreement(folder: Path, record: dict, extractor: str, arrays: dict, r
 def read_map(folder: str | Path, expected_extractor: str | None = None, with_tracks: bool = True) -> GSFFMap:
     """Read a map folder written by ``write_map``. Needs neither the 3DGS nor the images.
 
-    Descriptors come back as float32 rows re-normalised after their float16 storage. ``with_tracks=False``
-    skips the observations (faster for large maps; localization does not need them). A missing file, another
+    Descriptors come back as float32 rows re-normalised after their storage (decoded for a pqN codec, whose
+    ``encoding`` the map keeps). ``with_tracks=False`` skips the observations (faster for large maps;
+    localization does not need them). A missing file, another
     format version, or (when ``expected_extractor`` is given) another extractor raises ``MapFormatError``.
     """
     folder = Path(folder)
@@ -317,9 +313,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
         with h5py.File(descriptors_path, "r") as f:
             _check_version(f.attrs.get("format_version"), descriptors_path, folder)
             extractor, max_size = str(f.attrs["extractor"]), int(f.attrs["max_size"])
-            arrays = {
-                k: f[k][()] for k in ("point3D_ids", "xyz", "descriptors", "scores", "parent_ids", "rgb")
-            }
+            arrays, encoding = read_descriptors(f, descriptors_path)
     except (OSError, KeyError) as error:
         raise MapFormatError(
             f"{descriptors_path}: unreadable or incomplete ({error}); {_rebuild(folder)}"
@@ -329,9 +323,6 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
             f"{folder}: the map was built with extractor {extractor!r}, but {expected_extractor!r} was asked "
             f"for; use {extractor} or rebuild the map with gsff build --extractor {expected_extractor}"
         )
-    descriptors = arrays["descriptors"].astype(np.float32)
-    if descriptors.ndim == 2 and len(descriptors):
-        descriptors /= np.maximum(np.linalg.norm(descriptors, axis=1, keepdims=True), 1e-12)
     try:
         rec = pycolmap.Reconstruction(sparse)
     except Exception as error:  # pycolmap raises plain RuntimeError / ValueError on unreadable files
@@ -346,7 +337,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
         return GSFFMap(
             point_ids=point_ids,
             xyz=arrays["xyz"],
-            descriptors=descriptors,
+            descriptors=arrays["descriptors"],
             scores=arrays["scores"],
             parent_ids=arrays["parent_ids"],
             rgb=arrays["rgb"],
@@ -354,6 +345,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
             max_size=max_size,
             views=_read_views(rec, record),
             observations=_read_observations(rec, features_path, point_ids) if with_tracks else None,
+            encoding=encoding,
             config=record.get("config", {}),
             stats=record.get("stats", {}),
         )

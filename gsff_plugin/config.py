@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from .build.aggregate import AggregateSettings
+from .build.export import ExportSettings
 from .build.refine_points import RefinePointsSettings
 from .build.register import RegisterSettings
 from .build.select import METHODS, SelectSettings
@@ -59,6 +60,7 @@ class BuildConfig:
     register: RegisterSettings = field(default_factory=RegisterSettings)
     refine_points: RefinePointsSettings = field(default_factory=RefinePointsSettings, metadata={
         "flag_prefix": "refine-points"})
+    export: ExportSettings = field(default_factory=ExportSettings)
     allow_misaligned: bool = field(default=False, metadata={
         "help": "build even when the Gaussians look like another frame than the COLMAP model (recorded in "
                 "build.json; by default that stops the build)"})

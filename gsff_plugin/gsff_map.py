@@ -12,12 +12,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .codec import FLOAT16, Encoding
 from .errors import MapFormatError
 from .query.match import MapDescriptors, prepare_map
 from .views import View
 
 DESCRIPTOR_BYTES_ON_DISK = 2
-"""Descriptors are stored as float16."""
+"""Descriptors of a map without an ``encoding`` are stored as float16."""
 
 
 def _array(value, dtype, name: str, shape: tuple) -> np.ndarray:
@@ -102,6 +103,9 @@ class GSFFMap:
     - ``max_size``: longest edge in pixels of the working resolution of features, views and PnP.
     - ``views``: the training views (working resolution); ``observations``: the tracks into them, or None for
       a map without tracks (localization needs none).
+    - ``encoding``: how the points are stored when the codec is a product quantizer (``codec.Encoding``: codes,
+      codebooks, the positions' origin; then ``descriptors`` are its decoded rows and ``xyz`` its stored
+      positions), or None for the ``float16`` codec.
     - ``config``, ``stats``: JSON-able build configuration and statistics (saved to ``build.json``).
     """
 
@@ -115,6 +119,7 @@ class GSFFMap:
     rgb: np.ndarray | None = None
     views: list[View] = field(default_factory=list)
     observations: Observations | None = None
+    encoding: Encoding | None = None
     config: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -171,6 +176,11 @@ class GSFFMap:
         names = [view.name for view in self.views]
         if len(set(names)) != len(names):
             raise MapFormatError("GSFFMap.views: view names must be unique")
+        if self.encoding is not None and (len(self.encoding) != len(self) or self.encoding.dim != self.descriptor_dim):
+            raise MapFormatError(
+                f"GSFFMap.encoding: codes of {len(self.encoding)} points of {self.encoding.dim}-D descriptors, the "
+                f"map has {len(self)} points of {self.descriptor_dim}-D descriptors"
+            )
         obs = self.observations
         if obs is None:
             return
@@ -193,8 +203,16 @@ class GSFFMap:
     def descriptor_dim(self) -> int:
         return int(self.descriptors.shape[1])
 
+    @property
+    def codec(self) -> str:
+        """The codec the descriptors are stored in (``codec.CODECS``)."""
+        return FLOAT16 if self.encoding is None else self.encoding.codec
+
     def size_mb(self) -> float:
-        """MB (10^6 bytes) of what localization needs, as stored: xyz float64 + descriptors float16."""
+        """MB (10^6 bytes) of what localization needs, as stored in the map's codec: positions and descriptors
+        (``float16``: xyz float64 + descriptors float16; pqN: ``Encoding.stored_bytes``)."""
+        if self.encoding is not None:
+            return self.encoding.stored_bytes() / 1e6
         return (self.xyz.nbytes + len(self) * self.descriptor_dim * DESCRIPTOR_BYTES_ON_DISK) / 1e6
 
     def descriptors_on(self, device: str | torch.device = "cpu") -> MapDescriptors:

@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 
 from gsff_plugin.build.aggregate import AggregateSettings
+from gsff_plugin.build.export import ExportSettings
 from gsff_plugin.build.refine_points import RefinePointsSettings
 from gsff_plugin.build.register import RegisterSettings
 from gsff_plugin.build.select import SelectSettings
@@ -19,7 +20,7 @@ from gsff_plugin.settings import knobs
 FIELDS = [(SelectSettings, "anchors", 1), (SelectSettings, "seed", None), (RefinePointsSettings, "views", 1),
           (RefinePointsSettings, "min_views", 2), (LocalizerConfig, "num_keypoints", 1),
           (LocalizerConfig, "refine_iterations", 0), (SfMConfig, "num_keypoints", 1), (SfMConfig, "pairs_per_view", 1)]
-STAGES = (SplitSettings, AggregateSettings, SelectSettings, RegisterSettings, RefinePointsSettings)
+STAGES = (SplitSettings, AggregateSettings, SelectSettings, RegisterSettings, RefinePointsSettings, ExportSettings)
 
 OLD_BUILD_JSON_CONFIG = {
     "method": "plug", "tau": 0.1, "beta": 1.4, "anchors": 16384, "k": 32, "seed": 0, "max_size": 640,
@@ -50,7 +51,8 @@ def test_every_stage_knob_has_one_help_line_and_the_build_names_them_stage_dot_k
         "register.extractor", "register.sample_at", "register.precision", "register.max_size",
         "refine_points.enabled", "refine_points.views", "refine_points.radius", "refine_points.min_score",
         "refine_points.min_views", "refine_points.max_residual", "refine_points.move_scale",
-        "refine_points.memory_mb", "refine_points.spill_mb", "allow_misaligned", "allow_large_gaussians"]
+        "refine_points.memory_mb", "refine_points.spill_mb", "export.descriptors", "allow_misaligned",
+        "allow_large_gaussians"]
 
 
 def test_the_override_forms_give_one_config_and_keep_the_presets_other_knobs():
@@ -92,7 +94,7 @@ def test_to_dict_is_the_nested_build_json_config_and_from_dict_reads_it_back():
         "register": {"extractor": "disk", "sample_at": "auto", "precision": "auto", "max_size": 640},
         "refine_points": {"enabled": None, "views": 8, "radius": 3, "min_score": 0.75, "min_views": 3,
                           "max_residual": 1.0, "move_scale": 3.0, "memory_mb": 2048, "spill_mb": 16384},
-        "allow_misaligned": False, "allow_large_gaussians": False,
+        "export": {"descriptors": "float16"}, "allow_misaligned": False, "allow_large_gaussians": False,
     }
     recorded = {**plug.to_dict(), "selector": None, "device": "cpu", "package_version": "0.1.0"}
     assert BuildConfig.from_dict(recorded) == plug

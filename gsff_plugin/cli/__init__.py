@@ -32,6 +32,7 @@ SUBCOMMAND_MODULES = [
     "demo",
     "build",
     "localize",
+    "compress",
     "eval",
     "datasets",
     "synth",

@@ -3,8 +3,9 @@
 Stages (timed into ``build.json``, the paper's Table A1): input checks, pre-filter, split, aggregation,
 sampling (``build.select.select_map_gaussians``), registration (``build.register.register_descriptors``), point
 refinement (``build.refine_points``; by default with extractors that have dense descriptors,
-``RefinePointsSettings.runs``), export (``adapters.map_io.write_map``, atomic: an interrupted build leaves no
-map folder behind).
+``RefinePointsSettings.runs``), the descriptor codec's training (``export.descriptors`` other than float16:
+``adapters.quantizer.compress_map``, seeded with ``select.seed``), export (``adapters.map_io.write_map``, atomic: an
+interrupted build leaves no map folder behind).
 
 ``build_map`` takes a ``BuildConfig`` (``BuildConfig.preset(name, **overrides)`` for a preset) and the run's
 ``RunSettings``; ``main(conf, ...)`` takes one of the named nested dicts of ``confs`` (hloc's style) and returns the
@@ -31,11 +32,13 @@ from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, map_folder_bytes, write_map
 from ..adapters.outputs import check_output, check_room
+from ..adapters.quantizer import compress_map
 from ..baselines import SELECTORS
 from ..build.refine_points import RefinePointsSettings, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
 from ..build.window_cache import make_caches, registration_hook
+from ..codec import CENTROIDS, FLOAT16
 from ..config import PRESETS, BuildConfig, LocalizerConfig, RunSettings
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, InvalidConfigError, InvalidGaussiansError
@@ -239,6 +242,10 @@ def build_map(
             f"{out_dir} is not written: {note}. Fewer than {MIN_MAP_POINTS} points give no pose the localizer's "
             "confidence gate passes (LocalizerConfig.min_inliers)"
         )
+    codec = config.export.descriptors
+    if codec != FLOAT16 and len(selection.gaussians) < CENTROIDS:
+        raise InvalidConfigError(f"{out_dir} is not written: --descriptors {codec} trains {CENTROIDS} centroids, the "
+                                 f"map has {len(selection.gaussians)} points; use --descriptors {FLOAT16}")
     check_room(out_dir, map_folder_bytes(len(selection.gaussians), int(selection.weight_sets.offsets[-1]),
                                          extractor.dim, len(views)), "map folder")
     gsff_map = map_from_selection(
@@ -261,6 +268,8 @@ def build_map(
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
+    if codec != FLOAT16:
+        gsff_map = compress_map(gsff_map, codec, seed=config.select.seed)
     write_map(gsff_map, out_dir, overwrite=run.overwrite)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),

@@ -1,0 +1,81 @@
+"""``descriptors.h5``, what ``gsff localize`` loads of a map folder: one layout per descriptor codec (``codec``).
+
+Attrs ``format_version``, ``extractor``, ``max_size``, and ``codec`` (absent: ``float16``, every map written
+before the codecs). Datasets:
+- ``float16``: ``point3D_ids (M,) int64``, ``xyz (M,3) float64``, ``descriptors (M,D) float16``,
+  ``scores (M,) float32``, ``parent_ids (M,) int64``, ``rgb (M,3) uint8``.
+- ``pqN``: ``codes (M,N) uint8``, ``codebooks (N,256,D/N) float16`` (``codec.Encoding``), ``origin (3,) float64``,
+  ``xyz_offsets (M,3) float32`` (positions = origin + offsets), and losslessly narrowed and gzip-compressed
+  ``point3D_ids (M,) uint32``, ``parent_ids (M,) int32`` (int64 where the values need it), ``scores (M,)
+  float32``, ``rgb (M,3) uint8``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..codec import FLOAT16, Encoding, check_codec, unit_rows
+from ..errors import MapFormatError
+from ..gsff_map import GSFFMap
+
+PER_POINT = ("point3D_ids", "scores", "parent_ids", "rgb")
+"""Datasets of one row per point in every layout, beside positions and descriptors."""
+PACKED = {"compression": "gzip", "shuffle": True}
+"""h5py filters of a pqN layout's per-point datasets."""
+
+
+def _narrow(values: np.ndarray, dtype) -> np.ndarray:
+    """``values`` as ``dtype`` when that holds every one of them exactly, else unchanged."""
+    info = np.iinfo(dtype)
+    fits = not len(values) or (values.min() >= info.min and values.max() <= info.max)
+    return values.astype(dtype) if fits else values
+
+
+def write_descriptors(path: Path, gsff_map: GSFFMap, format_version: int) -> None:
+    """Write ``gsff_map``'s points to ``path`` in the layout of its codec (module docstring)."""
+    encoding = gsff_map.encoding
+    with h5py.File(path, "w") as f:
+        if encoding is None:
+            f.create_dataset("point3D_ids", data=gsff_map.point_ids)
+            f.create_dataset("xyz", data=gsff_map.xyz)
+            f.create_dataset("descriptors", data=gsff_map.descriptors.astype(np.float16))
+            f.create_dataset("scores", data=gsff_map.scores)
+            f.create_dataset("parent_ids", data=gsff_map.parent_ids)
+            f.create_dataset("rgb", data=gsff_map.rgb)
+        else:
+            f.attrs["codec"] = encoding.codec
+            f.create_dataset("codes", data=encoding.codes)
+            f.create_dataset("codebooks", data=encoding.codebooks)
+            f.create_dataset("origin", data=encoding.origin)
+            f.create_dataset("xyz_offsets", data=encoding.offsets(gsff_map.xyz))
+            f.create_dataset("point3D_ids", data=_narrow(gsff_map.point_ids, np.uint32), **PACKED)
+            f.create_dataset("parent_ids", data=_narrow(gsff_map.parent_ids, np.int32), **PACKED)
+            f.create_dataset("scores", data=gsff_map.scores, **PACKED)
+            f.create_dataset("rgb", data=gsff_map.rgb, **PACKED)
+        f.attrs["format_version"] = format_version
+        f.attrs["extractor"] = gsff_map.extractor
+        f.attrs["max_size"] = gsff_map.max_size
+
+
+def read_descriptors(f: h5py.File, path: Path) -> tuple[dict, Encoding | None]:
+    """The open ``descriptors.h5`` ``f`` at ``path`` as ``(arrays, encoding)``: ``arrays`` holds ``point3D_ids``,
+    ``scores``, ``parent_ids``, ``rgb`` as stored, ``xyz (M,3) float64`` and ``descriptors (M,D) float32`` unit
+    rows (decoded for a pqN codec). An unknown codec, codebooks that do not fit the codes, or a wrong shape raise
+    MapFormatError; a missing dataset KeyError."""
+    codec = f.attrs.get("codec", FLOAT16)
+    codec = codec.decode() if isinstance(codec, bytes) else str(codec)
+    check_codec(codec, f"{path}: codec")
+    arrays = {name: f[name][()] for name in PER_POINT}
+    if codec == FLOAT16:
+        return {**arrays, "xyz": f["xyz"][()], "descriptors": unit_rows(f["descriptors"][()])}, None
+    try:
+        encoding = Encoding(codec, f["codes"][()], f["codebooks"][()], f["origin"][()])
+    except MapFormatError as error:
+        raise MapFormatError(f"{path}: {error}") from error
+    offsets = f["xyz_offsets"][()]
+    if offsets.shape != (len(encoding), 3):
+        raise MapFormatError(f"{path}: xyz_offsets of shape {offsets.shape}, the codes hold {len(encoding)} points")
+    return {**arrays, "xyz": encoding.positions(offsets), "descriptors": encoding.decode()}, encoding

@@ -1,0 +1,48 @@
+"""A map folder re-stored in another descriptor codec without rebuilding (``gsff compress``).
+
+``compress_folder`` reads the map with its tracks, trains the codec on its descriptors
+(``adapters.quantizer.compress_map``, as a build with ``export.descriptors`` would), and writes a complete map
+folder atomically: ``descriptors.h5`` in the new codec and a new ``build.json``; ``sparse/`` and ``features.h5``
+are copied unchanged.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from ..adapters.atomic import atomic_folder
+from ..adapters.descriptors_file import write_descriptors
+from ..adapters.map_io import (
+    BUILD_FILE,
+    DESCRIPTORS_FILE,
+    FEATURES_FILE,
+    FORMAT_VERSION,
+    SPARSE_DIR,
+    build_record,
+    read_map,
+)
+from ..adapters.outputs import check_output
+from ..adapters.quantizer import compress_map
+from ..gsff_map import GSFFMap
+
+
+def compress_folder(map_dir: str | Path, out_dir: str | Path, codec: str, seed: int | None = None,
+                    overwrite: bool = False) -> GSFFMap:
+    """Write the map folder ``map_dir`` to ``out_dir`` with its descriptors in ``codec`` (``codec.CODECS``);
+    returns the map as stored there. ``seed``: the codec's k-means seed (None: the map's ``select.seed``, as its
+    build would have used). ``out_dir`` may not exist unless ``overwrite`` (then only a map folder is replaced) and
+    is never ``map_dir`` or inside it."""
+    map_dir, out_dir = Path(map_dir), Path(out_dir)
+    check_output(out_dir, overwrite, marker=BUILD_FILE, inputs=[("map folder", map_dir)], kind="map folder")
+    gsff_map = read_map(map_dir)
+    if seed is None:
+        seed = int(gsff_map.config.get("select", {}).get("seed", 0))
+    compressed = compress_map(gsff_map, codec, seed)
+    record = build_record(compressed)
+    with atomic_folder(out_dir, overwrite=overwrite) as tmp:
+        shutil.copytree(map_dir / SPARSE_DIR, tmp / SPARSE_DIR)
+        shutil.copyfile(map_dir / FEATURES_FILE, tmp / FEATURES_FILE)
+        write_descriptors(tmp / DESCRIPTORS_FILE, compressed, FORMAT_VERSION)
+        (tmp / BUILD_FILE).write_text(record, encoding="utf-8")
+    return compressed
