@@ -41,6 +41,7 @@ def train_pq(descriptors: np.ndarray, codec: str, seed: int = 0) -> tuple[np.nda
     pq = faiss.ProductQuantizer(dim, parts, 8)
     pq.cp.seed = seed
     pq.cp.niter = ITERATIONS
+    pq.cp.min_points_per_centroid = 1  # a map trains on the points it has: no warning below faiss's 39 a centroid
     pq.train(rows)
     books = faiss.vector_to_array(pq.centroids).reshape(parts, CENTROIDS, dim // parts).astype(np.float16)
     faiss.copy_array_to_vector(books.astype(np.float32).ravel(), pq.centroids)

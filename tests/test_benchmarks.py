@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.stem not in ("__init__", "__main__",
                                                                                         "common"))
 ELSEWHERE = {"device_check": "tests/test_device_check.py"}
-SMOKED = {"accuracy", "aggregation_memory", "confidence_gate", "distributed", "ground_truth_noise", "localize",
-          "paired_queries", "raster", "sampling", "splitting", "throughput"}
+SMOKED = {"accuracy", "aggregation_memory", "compact_maps", "confidence_gate", "distributed", "ground_truth_noise",
+          "localize", "paired_queries", "raster", "sampling", "splitting", "throughput"}
 pytestmark = pytest.mark.slow
 NUMBER = r"[-+]?\d[\d,]*\.?\d*(?:e[-+]?\d+)?|inf|nan"
 
@@ -96,6 +96,22 @@ def test_aggregation_memory():
     assert 0.3 * model < peak < 4 * model
     final = float(re.search(r"final weight sets: +(\S+) MiB", printed).group(1))
     assert final == pytest.approx((12 * entries + 20 * gaussians) / 2**20, abs=0.05)
+
+
+def test_compact_maps(tmp_path):
+    printed = run("compact_maps", "--smoke", "--work", tmp_path, "--plot", tmp_path / "compact.png")
+    header, rows = table(printed, "| map ")
+    assert header[:3] == ["map", "codec", "descriptors.h5 MB"]
+    assert [row[:2] for row in rows] == [["plug", "float16"], ["plug", "pq16"]]
+    float16, pq16 = rows
+    assert float(pq16[2]) < float(float16[2]) / 4  # 16 code bytes and 12 of position against 256 + 24 a point
+    assert float16[4] == "1 / 1" and 0.5 < numbers(pq16[4])[0] < 1 and float16[9] == "-"
+    wins, losses, p_value = numbers(pq16[9])
+    assert wins + losses <= 2 and p_value == (0.5 if {wins, losses} == {0, 2} else 1.0)  # 2 queries: 2/4 or all
+    for row in rows:
+        t_cm, r_deg = numbers(row[5])
+        assert 0 < t_cm < 50 and 0 < r_deg < 5
+    assert (tmp_path / "compact.png").stat().st_size > 1000
 
 
 def test_confidence_gate(tmp_path):
