@@ -22,6 +22,9 @@ from ..gsff_map import GSFFMap
 
 ITERATIONS = 25
 """k-means iterations of each sub-quantizer (faiss's default)."""
+MIN_PART = 8
+"""Sub-vectors narrower than this are zero-padded to it for faiss, which finds nearest centroids many times slower
+below 8 dimensions; zeros change no distance and no centroid."""
 
 
 def train_pq(descriptors: np.ndarray, codec: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -37,15 +40,19 @@ def train_pq(descriptors: np.ndarray, codec: str, seed: int = 0) -> tuple[np.nda
     if num < CENTROIDS:
         raise InvalidConfigError(f"descriptors {codec}: a map of {num} points is too small to train {CENTROIDS} "
                                  f"centroids per sub-quantizer; use --descriptors {FLOAT16}")
+    part, width = dim // parts, max(dim // parts, MIN_PART)
+    padded = np.zeros((num, parts, width), dtype=np.float32)
+    padded[:, :, :part] = rows.reshape(num, parts, part)
+    padded = padded.reshape(num, parts * width)
     faiss.omp_set_num_threads(torch.get_num_threads())
-    pq = faiss.ProductQuantizer(dim, parts, 8)
+    pq = faiss.ProductQuantizer(parts * width, parts, 8)
     pq.cp.seed = seed
     pq.cp.niter = ITERATIONS
     pq.cp.min_points_per_centroid = 1  # a map trains on the points it has: no warning below faiss's 39 a centroid
-    pq.train(rows)
-    books = faiss.vector_to_array(pq.centroids).reshape(parts, CENTROIDS, dim // parts).astype(np.float16)
+    pq.train(padded)
+    books = faiss.vector_to_array(pq.centroids).reshape(parts, CENTROIDS, width).astype(np.float16)
     faiss.copy_array_to_vector(books.astype(np.float32).ravel(), pq.centroids)
-    return pq.compute_codes(rows), books
+    return pq.compute_codes(padded), np.ascontiguousarray(books[:, :, :part])
 
 
 def compress_map(gsff_map: GSFFMap, codec: str, seed: int = 0) -> GSFFMap:

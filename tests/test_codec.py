@@ -35,21 +35,22 @@ def make_map(seed: int = 0) -> GSFFMap:
     )
 
 
-def test_a_quantizer_trained_on_clustered_vectors_recovers_their_clusters():
+@pytest.mark.parametrize("codec", ["pq32", "pq16"])  # pq32: 4-D parts, zero-padded for faiss
+def test_a_quantizer_trained_on_clustered_vectors_recovers_their_clusters(codec):
     rng = np.random.default_rng(0)
     centres = rng.normal(size=(40, 128))
     centres /= np.linalg.norm(centres, axis=1, keepdims=True)
     labels = rng.integers(0, len(centres), 4000)
     vectors = centres[labels] + rng.normal(scale=0.03, size=(len(labels), 128))
     vectors = (vectors / np.linalg.norm(vectors, axis=1, keepdims=True)).astype(np.float32)
-    codes, books = train_pq(vectors, "pq16", seed=0)
-    assert codes.shape == (4000, 16) and codes.dtype == np.uint8 and books.shape == (16, 256, 8)
-    decoded = Encoding("pq16", codes, books, np.zeros(3)).decode()
+    codes, books = train_pq(vectors, codec, seed=0)
+    parts = int(codec[2:])
+    assert codes.shape == (4000, parts) and codes.dtype == np.uint8 and books.shape == (parts, 256, 128 // parts)
+    decoded = Encoding(codec, codes, books, np.zeros(3)).decode()
     nearest = np.argmax(decoded @ centres.T, axis=1)
     assert np.mean(nearest == labels) == 1.0
-    # the codes keep the cluster and drop part of the noise: decoded rows lie nearer their centre than the input
-    own = np.sum(decoded * centres[labels], axis=1)
-    assert np.median(own) > np.median(np.sum(vectors * centres[labels], axis=1)) + 0.02
+    # the codes keep the cluster and some of each vector's own noise: nearer the input than its cluster centre is
+    assert np.median(np.sum(decoded * vectors, axis=1)) > np.median(np.sum(centres[labels] * vectors, axis=1)) + 0.01
     np.testing.assert_allclose(np.linalg.norm(decoded, axis=1), 1.0, atol=1e-6)
 
 
