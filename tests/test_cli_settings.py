@@ -92,6 +92,7 @@ def test_the_build_flags_are_one_per_knob_and_the_point_refinement_is_named_apar
         **{f"refine_points.{knob}": [f"--refine-points-{knob.replace('_', '-')}"]
            for knob in ("views", "radius", "min_score", "min_views", "max_residual", "move_scale", "memory_mb",
                         "spill_mb")},
+        "export.descriptors": ["--descriptors"],
         "allow_misaligned": ["--allow-misaligned", "--no-allow-misaligned"],
         "allow_large_gaussians": ["--allow-large-gaussians", "--no-allow-large-gaussians"],
     }

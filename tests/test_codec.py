@@ -203,3 +203,16 @@ def test_the_demo_map_compressed_to_pq16_still_localizes_its_queries(demo_run, t
     print("pq16 demo errors (cm, deg):", np.round(errors.t_err * 100, 2).tolist(), np.round(errors.r_err, 3).tolist())
     assert errors.localized.all()  # the float16 demo map: median 0.6 cm / 0.17 deg (docs/RESULTS.md)
     assert np.max(errors.t_err) < 0.03 and np.max(errors.r_err) < 1.0 and np.median(errors.t_err) < 0.015
+
+
+def test_gsff_compress_writes_a_map_in_the_codec_asked_for_and_never_into_its_input(pq_folder, tmp_path, caplog):
+    from gsff_plugin.cli import main
+
+    assert main(["compress", str(pq_folder), "--out", str(tmp_path / "pq8"), "--descriptors", "pq8"]) == 0
+    back = read_map(tmp_path / "pq8")
+    assert back.codec == "pq8" and back.stats["descriptor_codec"]["seed"] == 3  # the map's select.seed
+    assert main(["compress", str(tmp_path / "pq8"), "--out", str(tmp_path / "pq8"), "--descriptors", "pq8",
+                 "--overwrite"]) == 2
+    assert "pq8 is the map folder" in caplog.text and "an output never replaces" in caplog.text
+    assert main(["compress", str(pq_folder), "--out", str(tmp_path / "pq8"), "--descriptors", "pq16"]) == 2
+    assert "already exists" in caplog.text and read_map(tmp_path / "pq8").codec == "pq8"

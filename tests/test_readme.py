@@ -121,7 +121,8 @@ def test_the_use_section_parses_with_the_commands_it_names():
     (block,) = section_blocks("Use")["bash"]
     commands = [line.split("#")[0].split() for line in block.replace("\\\n", " ").splitlines()]
     commands = [[word.strip('"') for word in words[1:]] for words in commands if words[:1] == ["gsff"]]
-    assert {words[0] for words in commands} == {"build", "localize", "eval", "synth", "cambridge", "7scenes"}
+    assert {words[0] for words in commands} == {"build", "localize", "compress", "eval", "synth", "cambridge",
+                                           "7scenes"}
     for words in commands:
         args = build_parser(words[0]).parse_args(words)
         assert args.command == words[0] and callable(args.func)
