@@ -90,6 +90,18 @@ class Observations:
     def __len__(self) -> int:
         return len(self.view_ids)
 
+    def strongest(self, views_per_point: int) -> Observations:
+        """Each point's ``views_per_point`` entries of the largest weights (equal weights: the lower view id
+        first), still sorted by view within the point; a point with fewer keeps all of them."""
+        rows = self.point_rows
+        by_weight = np.lexsort((self.view_ids, -self.weights, rows))
+        rank = np.empty(len(self), dtype=np.int64)
+        rank[by_weight] = np.arange(len(self)) - np.repeat(self.offsets[:-1], self.counts)
+        keep = np.flatnonzero(rank < views_per_point)
+        counts = np.bincount(rows[keep], minlength=len(self.offsets) - 1)
+        return Observations(np.concatenate([[0], np.cumsum(counts)]), self.view_ids[keep], self.pixels_xy[keep],
+                            self.weights[keep])
+
 
 @dataclass(frozen=True, eq=False, kw_only=True)
 class GSFFMap:

@@ -506,3 +506,27 @@ def test_the_room_for_the_map_is_checked_before_registration_and_the_estimate_ho
         build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
                         tmp_path / "map2", config=config, run=CPU)
     assert not (tmp_path / "map2").exists()
+
+
+def test_track_views_keeps_each_points_strongest_views_in_the_hloc_export_only(scene_copy, tmp_path, monkeypatch):
+    from gsff_plugin.adapters.map_io import read_map
+
+    import gsff_plugin.pipelines.build as build
+
+    config = BuildConfig.preset("plug", select={"anchors": 2048}, register={"extractor": "aliked-t16", "max_size": 96})
+    estimates = []
+    estimate = build.map_folder_bytes
+    monkeypatch.setattr(build, "map_folder_bytes", lambda *args: estimates.append(estimate(*args)) or estimates[-1])
+    for name, views in (("full", 0), ("two", 2)):
+        build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply", tmp_path / name,
+                        config=config.with_(**{"export.track_views": views}), run=CPU)
+    full, two = read_map(tmp_path / "full"), read_map(tmp_path / "two")
+    assert full.observations.counts.max() > 2 and two.observations.counts.max() == 2
+    expected = full.observations.strongest(2)
+    for key in ("offsets", "view_ids", "pixels_xy", "weights"):
+        assert np.array_equal(getattr(two.observations, key), getattr(expected, key)), key
+    for key in ("point_ids", "xyz", "descriptors", "scores"):  # what gsff localize loads does not change
+        assert np.array_equal(getattr(two, key), getattr(full, key)), key
+    written = sum(path.stat().st_size for path in (tmp_path / "two").rglob("*") if path.is_file())
+    assert 0.99 * written < estimates[1] < 1.01 * written < 0.9 * estimates[0]
+    assert json.loads((tmp_path / "two" / "build.json").read_text())["config"]["export"]["track_views"] == 2

@@ -87,12 +87,13 @@ def test_the_build_flags_are_one_per_knob_and_the_point_refinement_is_named_apar
         "split.beta": ["--beta"], "aggregate.tau": ["--tau"], "aggregate.backend": ["--backend"],
         "select.anchors": ["--anchors"], "select.k": ["--k"], "select.seed": ["--seed"],
         "register.extractor": ["--extractor"], "register.sample_at": ["--sample-at"],
-        "register.precision": ["--precision"], "register.max_size": ["--max-size"],
+        "register.precision": ["--precision"], "register.feature_backend": ["--feature-backend"],
+        "register.max_size": ["--max-size"],
         "refine_points.enabled": ["--refine-points", "--no-refine-points"],
         **{f"refine_points.{knob}": [f"--refine-points-{knob.replace('_', '-')}"]
            for knob in ("views", "radius", "min_score", "min_views", "max_residual", "move_scale", "memory_mb",
                         "spill_mb")},
-        "export.descriptors": ["--descriptors"],
+        "export.descriptors": ["--descriptors"], "export.track_views": ["--track-views"],
         "allow_misaligned": ["--allow-misaligned", "--no-allow-misaligned"],
         "allow_large_gaussians": ["--allow-large-gaussians", "--no-allow-large-gaussians"],
     }

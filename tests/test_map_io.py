@@ -440,3 +440,18 @@ def test_invalid_observations_are_rejected():
             observations=Observations([0, 1], [0], [[1, 1]], [0.5]),
         )
 
+
+
+def test_strongest_keeps_each_points_largest_weights_in_view_order():
+    # point 0: 4 views, weights 0.2 0.9 0.5 0.9 -> the two 0.9 (views 1 and 3); point 1: one view; point 2: 0.3 0.7
+    obs = Observations(offsets=[0, 4, 5, 7], view_ids=[0, 1, 2, 3, 2, 0, 3],
+                       pixels_xy=np.arange(14, dtype=np.float64).reshape(7, 2),
+                       weights=[0.2, 0.9, 0.5, 0.9, 0.4, 0.3, 0.7])
+    two = obs.strongest(2)
+    assert two.offsets.tolist() == [0, 2, 3, 5]
+    assert two.view_ids.tolist() == [1, 3, 2, 0, 3]
+    assert two.weights.tolist() == pytest.approx([0.9, 0.9, 0.4, 0.3, 0.7])
+    assert two.pixels_xy.tolist() == obs.pixels_xy[[1, 3, 4, 5, 6]].tolist()
+    one = obs.strongest(1)  # a tie goes to the lower view id
+    assert one.view_ids.tolist() == [1, 2, 3]
+    assert obs.strongest(10).view_ids.tolist() == obs.view_ids.tolist()

@@ -248,8 +248,10 @@ def build_map(
     if codec != FLOAT16 and len(selection.gaussians) < CENTROIDS:
         raise InvalidConfigError(f"{out_dir} is not written: --descriptors {codec} trains {CENTROIDS} centroids, the "
                                  f"map has {len(selection.gaussians)} points; use --descriptors {FLOAT16}")
-    check_room(out_dir, map_folder_bytes(len(selection.gaussians), int(selection.weight_sets.offsets[-1]),
-                                         extractor.dim, len(views)), "map folder")
+    track_views = config.export.track_views
+    entries = torch.diff(selection.weight_sets.offsets.cpu())
+    exported = int((entries.clamp(max=track_views) if track_views else entries).sum())
+    check_room(out_dir, map_folder_bytes(len(selection.gaussians), exported, extractor.dim, len(views)), "map folder")
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded,
         config.register.max_size, sample_at=config.register.sample_at, executor=executor,
@@ -272,6 +274,8 @@ def build_map(
         gsff_map.stats["small_map"] = note
     if codec != FLOAT16:
         gsff_map = compress_map(gsff_map, codec, seed=config.select.seed)
+    if track_views:
+        gsff_map = dataclasses.replace(gsff_map, observations=gsff_map.observations.strongest(track_views))
     write_map(gsff_map, out_dir, overwrite=run.overwrite)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
