@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 
@@ -31,6 +30,7 @@ from gsff_plugin.adapters import read_image
 from gsff_plugin.adapters.map_io import DESCRIPTORS_FILE, read_map
 from gsff_plugin.adapters.real_scenes import read_scene
 from gsff_plugin.eval.metrics import compute_errors
+from gsff_plugin.eval.paired import compare_paired
 
 from benchmarks.common import markdown_table, prepare, synthetic
 from gsff_plugin.cli.threads import apply_thread_policy
@@ -42,15 +42,6 @@ from gsff_plugin.pipelines.localize_image import localize_image
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 SMOKE_SCENE = {"num_query": 2}
 """The smoke run's scene: the tiny room with 2 queries."""
-
-
-def sign_test(wins: int, losses: int) -> float:
-    """Two-sided p-value of ``wins`` against ``losses`` under the null of a fair coin (exact binomial)."""
-    n = wins + losses
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2**n
-    return min(1.0, 2 * tail)
 
 
 def folder_mb(folder: Path) -> float:
@@ -89,8 +80,8 @@ def localize_variants(folders: dict, scene, names: list[str]) -> dict:
 
 def paired(a: np.ndarray, b: np.ndarray) -> str:
     """``b`` against ``a``: wins (lower error) / losses and the sign test's p-value."""
-    wins, losses = int((b < a).sum()), int((b > a).sum())
-    return f"{wins} / {losses} (p {sign_test(wins, losses):.3f})"
+    result = compare_paired(a, b)
+    return f"{result.wins} / {result.losses} (p {result.p_value:.3f})"
 
 
 def report(records: dict, folders: dict, names: list[str], versus: str | None) -> tuple[list[str], list[list]]:
