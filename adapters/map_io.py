@@ -4,14 +4,15 @@ Layout (``FORMAT_VERSION`` 1), everything at the map's working resolution:
 - ``sparse/``: COLMAP binary model. One PINHOLE camera per distinct (K, width, height); image id = view
   index + 1, named as the view. Image keypoints are the argmax pixels (COLMAP convention) of the map points
   seen in that view, ordered by map row; points3D are the map points (ids = ``point_ids``, xyz, rgb) with one
-  track element per observation.
+  track element per observation (a build's ``export.track_views`` keeps each point's strongest views).
 - ``descriptors.h5``: the points in the map's descriptor codec (``adapters.descriptors_file``): attrs
   ``format_version``, ``extractor``, ``max_size``, ``codec`` (absent: ``float16``); for ``float16`` datasets
   ``point3D_ids (M,) int64``, ``xyz (M,3) float64``, ``descriptors (M,D) float16``, ``scores (M,) float32``,
   ``parent_ids (M,) int64``, ``rgb (M,3) uint8``; for ``pqN`` the codes, codebooks, float32 positions from a
   float64 origin and narrowed, compressed ids, scores and colours.
 - ``features.h5`` (hloc layout): a group per image name (a '/' in a name nests groups) with ``keypoints (N,2)
-  float32`` (hloc convention = COLMAP - 0.5), ``descriptors (D,N) float16`` (the map points' descriptors),
+  float32`` (hloc convention = COLMAP - 0.5), ``descriptors (D,N) float16`` (the map points' descriptors,
+  before a pqN codec: as in a float16 map),
   ``scores (N,) float32`` (the observation weights), ``image_size (2,) int64`` (w, h). Keypoint i is the
   COLMAP image's point2D i.
 - ``build.json``: format and package versions, extractor, max_size, descriptor codec, counts, map size, the views'
@@ -139,15 +140,21 @@ def build_record(gsff_map: GSFFMap) -> str:
     return json.dumps(record, indent=2, default=_json_default) + "\n"
 
 
-def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -> Path:
+def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False,
+              export_map: GSFFMap | None = None) -> Path:
     """Write ``gsff_map`` as a map folder at ``out_dir`` (layout in the module docstring), atomically.
 
     The map needs ``views`` and ``observations`` with at least one observation per point (every point3D gets
-    a track). An existing ``out_dir`` is an error unless ``overwrite`` (then only a map folder or an empty
-    folder is replaced: ``outputs.check_output``). A failure leaves neither ``out_dir`` nor a temporary behind.
-    Returns ``out_dir``.
+    a track). ``export_map``: the same points before their descriptor codec (same ids, views and tracks), whose
+    positions and descriptors the hloc export (``sparse/``, ``features.h5``) holds; default ``gsff_map``. An
+    existing ``out_dir`` is an error unless ``overwrite`` (then only a map folder or an empty folder is replaced:
+    ``outputs.check_output``). A failure leaves neither ``out_dir`` nor a temporary behind. Returns ``out_dir``.
     """
     out_dir = Path(out_dir)
+    export_map = export_map or gsff_map
+    if export_map.observations is not gsff_map.observations or not np.array_equal(export_map.point_ids,
+                                                                                  gsff_map.point_ids):
+        raise MapFormatError("write_map: export_map must hold the map's points and tracks (before the codec)")
     obs = gsff_map.observations
     if obs is None or not gsff_map.views:
         raise MapFormatError("write_map: the map has no views / observations; a map folder needs tracks")
@@ -162,11 +169,11 @@ def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False) -
     record = build_record(gsff_map)
     kp_index, view_entries = _keypoint_indices(obs, len(gsff_map.views))
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
-        rec = _build_reconstruction(gsff_map, kp_index, view_entries)
+        rec = _build_reconstruction(export_map, kp_index, view_entries)
         (tmp / SPARSE_DIR).mkdir()
         rec.write(tmp / SPARSE_DIR)
         write_descriptors(tmp / DESCRIPTORS_FILE, gsff_map, FORMAT_VERSION)
-        _write_features(tmp / FEATURES_FILE, gsff_map, view_entries)
+        _write_features(tmp / FEATURES_FILE, export_map, view_entries)
         (tmp / BUILD_FILE).write_text(record, encoding="utf-8")
     logger.info(
         "wrote map %s: %d points, %d views, %.2f MB",

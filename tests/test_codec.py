@@ -175,6 +175,8 @@ def test_compress_gives_the_build_with_that_codec_and_a_seeded_build_repeats_byt
     compressed = compress_folder(tmp_path / "float16", tmp_path / "compressed", "pq16")
     for name in ("features.h5", "sparse/points3D.bin", "sparse/images.bin", "sparse/cameras.bin"):
         assert (tmp_path / "compressed" / name).read_bytes() == (tmp_path / "float16" / name).read_bytes(), name
+        # the build's hloc export holds the points before the codec, as the compressed copy does
+        assert (tmp_path / "pq16" / name).read_bytes() == (tmp_path / "float16" / name).read_bytes(), name
     back, reference = read_map(tmp_path / "compressed"), read_map(tmp_path / "pq16")
     assert compressed.stats["descriptor_codec"]["seed"] == 5  # the map's select.seed, as its build used
     np.testing.assert_array_equal(back.encoding.codes, reference.encoding.codes)

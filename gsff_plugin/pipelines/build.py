@@ -272,11 +272,12 @@ def build_map(
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
-    if codec != FLOAT16:
-        gsff_map = compress_map(gsff_map, codec, seed=config.select.seed)
     if track_views:
         gsff_map = dataclasses.replace(gsff_map, observations=gsff_map.observations.strongest(track_views))
-    write_map(gsff_map, out_dir, overwrite=run.overwrite)
+    export_map = gsff_map
+    if codec != FLOAT16:
+        gsff_map = compress_map(gsff_map, codec, seed=config.select.seed)
+    write_map(gsff_map, out_dir, overwrite=run.overwrite, export_map=export_map)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
         mapping_seconds, ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()),
