@@ -65,6 +65,9 @@ class BuildConfig:
     allow_large_gaussians: bool = field(default=False, metadata={
         "help": "build even when many Gaussians are far larger than the whole scene (by default that stops the "
                 "build before the rasterizer's passes)"})
+    allow_mismatched_images: bool = field(default=False, metadata={
+        "help": "write the map even when the point refinement finds that the training images do not show the "
+                "COLMAP model's scene (by default that stops the build before the map is written)"})
 
     def __post_init__(self) -> None:
         check_choice(self, "method", METHODS)
@@ -72,7 +75,7 @@ class BuildConfig:
             inner = nested_class(stage)
             if inner is not None and not isinstance(getattr(self, stage.name), inner):
                 raise InvalidConfigError(f"{stage.name} = {getattr(self, stage.name)!r} must be a {inner.__name__}")
-        for name in ("allow_misaligned", "allow_large_gaussians"):
+        for name in ("allow_misaligned", "allow_large_gaussians", "allow_mismatched_images"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidConfigError(f"{name} = {getattr(self, name)!r} must be True or False")
 

@@ -25,6 +25,11 @@ class FrameMismatchError(GSFFError, ValueError):
     """Gaussians and COLMAP cameras clearly live in different coordinate frames."""
 
 
+class ImageMismatchError(GSFFError, ValueError):
+    """Training images that do not show what the COLMAP model and the Gaussians do (another scene's photos under
+    the model's names, or the names shuffled)."""
+
+
 class MapFormatError(GSFFError, ValueError):
     """A map folder is incomplete, of another version, or made with another feature extractor."""
 

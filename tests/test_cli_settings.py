@@ -91,9 +91,10 @@ def test_the_build_flags_are_one_per_knob_and_the_point_refinement_is_named_apar
         "refine_points.enabled": ["--refine-points", "--no-refine-points"],
         **{f"refine_points.{knob}": [f"--refine-points-{knob.replace('_', '-')}"]
            for knob in ("views", "radius", "min_score", "min_views", "max_residual", "move_scale", "memory_mb",
-                        "spill_mb")},
+                        "spill_mb", "max_passes")},
         "allow_misaligned": ["--allow-misaligned", "--no-allow-misaligned"],
         "allow_large_gaussians": ["--allow-large-gaussians", "--no-allow-large-gaussians"],
+        "allow_mismatched_images": ["--allow-mismatched-images", "--no-allow-mismatched-images"],
     }
     localize = options(subparser("localize"))
     assert localize["refine_radius"].option_strings == ["--refine-radius"]

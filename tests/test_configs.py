@@ -50,7 +50,8 @@ def test_every_stage_knob_has_one_help_line_and_the_build_names_them_stage_dot_k
         "register.extractor", "register.sample_at", "register.precision", "register.max_size",
         "refine_points.enabled", "refine_points.views", "refine_points.radius", "refine_points.min_score",
         "refine_points.min_views", "refine_points.max_residual", "refine_points.move_scale",
-        "refine_points.memory_mb", "refine_points.spill_mb", "allow_misaligned", "allow_large_gaussians"]
+        "refine_points.memory_mb", "refine_points.spill_mb", "refine_points.max_passes", "allow_misaligned",
+        "allow_large_gaussians", "allow_mismatched_images"]
 
 
 def test_the_override_forms_give_one_config_and_keep_the_presets_other_knobs():
@@ -91,8 +92,9 @@ def test_to_dict_is_the_nested_build_json_config_and_from_dict_reads_it_back():
         "select": {"anchors": 16384, "k": 32, "seed": 0},
         "register": {"extractor": "disk", "sample_at": "auto", "precision": "auto", "max_size": 640},
         "refine_points": {"enabled": None, "views": 8, "radius": 3, "min_score": 0.75, "min_views": 3,
-                          "max_residual": 1.0, "move_scale": 3.0, "memory_mb": 2048, "spill_mb": 16384},
-        "allow_misaligned": False, "allow_large_gaussians": False,
+                          "max_residual": 1.0, "move_scale": 3.0, "memory_mb": 2048, "spill_mb": 16384,
+                          "max_passes": 4},
+        "allow_misaligned": False, "allow_large_gaussians": False, "allow_mismatched_images": False,
     }
     recorded = {**plug.to_dict(), "selector": None, "device": "cpu", "package_version": "0.1.0"}
     assert BuildConfig.from_dict(recorded) == plug

@@ -7,6 +7,7 @@ refinement must bring them back onto it.
 """
 
 import pickle
+import re
 import shutil
 import tempfile
 import types
@@ -200,8 +201,8 @@ def test_a_small_memory_budget_gives_the_same_points_from_disk_or_in_more_passes
     lists = [list(range(6))] * len(surface)
     extents = torch.full((len(surface),), 0.1)
     one = build(views, surface, extents, lists, radius=10)  # 42 kB a pair: 24 pairs = 4 points a MB
-    chunks = {spill_mb: build(views, surface, extents, lists, radius=10, memory_mb=1,
-                              spill_mb=spill_mb) for spill_mb in (16384, 3, 0)}
+    chunks = {spill_mb: build(views, surface, extents, lists, radius=10, memory_mb=1, spill_mb=spill_mb,
+                              max_passes=8) for spill_mb in (16384, 3, 0)}
     stats = {key: built.stats["point_refinement"] for key, built in [("one", one), *chunks.items()]}
     assert (stats["one"]["window_chunks"], stats["one"]["passes_over_views"], stats["one"]["spilled_mb"]) == (1, 1, 0)
     chunk_mb = 4 * 6 * WindowCache.pair_bytes(10, DIM) / 2**20  # 4 points of 6 pairs; the 8th chunk has 2 points
@@ -222,7 +223,7 @@ def test_without_a_temporary_folder_the_chunks_cost_passes(scene, tmp_path, monk
     views, surface = scene
     lists = [list(range(6))] * len(surface)
     extents = torch.full((len(surface),), 0.1)
-    built = build(views, surface, extents, lists, radius=10, memory_mb=1)
+    built = build(views, surface, extents, lists, radius=10, memory_mb=1, max_passes=8)
     stats = built.stats["point_refinement"]
     assert (stats["window_chunks"], stats["passes_over_views"], stats["spilled_mb"]) == (8, 8, 0)
     assert "no temporary folder for the descriptor windows" in caplog.text
@@ -462,8 +463,11 @@ def test_a_temporary_folder_without_room_is_said_with_the_passes_it_costs(scene,
         spilled = [cache.spill is not None for cache in caches]
         assert len(caches) == 8 and spilled == [False, True] + [False] * 6
         (warning,) = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-        assert warning.startswith(f"point refinement: 6 of the 8 window chunks do not fit in {tmp_path} "
-                                  f"({window_cache.SPILL_MARGIN_MB + 1} MB free, {window_cache.SPILL_MARGIN_MB} MB")
+        assert re.fullmatch(
+            rf"point refinement: the descriptor windows take \d+ MB: 8 chunks of refine_points.memory_mb = 1, 6 of "
+            rf"them not fitting in {re.escape(str(tmp_path))} \({window_cache.SPILL_MARGIN_MB + 1} MB free, "
+            rf"{window_cache.SPILL_MARGIN_MB} MB of them kept free\), so the extractor passes over the views 7 "
+            r"times: give TMPDIR .*", warning), warning
         caplog.clear()
         caches_of(selection, views, RefinePointsSettings(radius=10, memory_mb=1, spill_mb=0), spill_dir=tmp_path)
         assert not [r for r in caplog.records if r.levelname == "WARNING"]  # asked for: no warning

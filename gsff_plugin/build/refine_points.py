@@ -15,9 +15,13 @@ views' contributions kept), and its tracks become the sub-pixel peaks (kept view
 (its other views).
 
 The windows come from ``window_cache`` (filled during registration's pass, chunked within ``memory_mb``,
-further chunks spilled to temporary files up to ``spill_mb``). In the statistics, ``searched_pairs`` counts the
+further chunks spilled to temporary files up to ``spill_mb``; a plan of more than ``max_passes`` passes over the
+views is refused before registration). In the statistics, ``searched_pairs`` counts the
 valid pairs (the ones searched), ``found_pairs`` those whose peak was kept, ``window_chunks`` the chunks,
-``spilled_mb`` what went to disk, ``passes_over_views`` the extractor's passes (registration's included).
+``spilled_mb`` what went to disk, ``passes_over_views`` the extractor's passes (registration's included),
+``triangulable_points`` the points with ``min_views`` searched pairs, ``triangulated_points`` those with
+``min_views`` found observations, of which ``points_moved`` met all the bounds. Training images that are not
+the photos of the model leave few of the triangulable points moved (``images_mismatch``).
 
 Conventions: COLMAP pixels (centre of pixel (x, y) at (x + 0.5, y + 0.5)); world-to-camera poses; undistorted
 pinhole views (``views.View``); distances in the units of the map.
@@ -41,6 +45,12 @@ from .aggregate import WeightSets
 from .register import softmax_weights
 from .triangulation import project, residuals, triangulate, view_tensors, window_bilinear
 from .window_cache import CHUNK_POINTS, WindowCache
+
+MISMATCH_MOVED_SHARE = 0.1
+"""``images_mismatch``: the share of the triangulable points moved below which the training images are called
+mismatched (right and wrong images measured in docs/RESULTS.md)."""
+MISMATCH_MIN_POINTS = 100
+"""Triangulable points ``images_mismatch`` needs to judge at all."""
 
 
 @dataclass(frozen=True)
@@ -67,11 +77,16 @@ class RefinePointsSettings:
     spill_mb: int = field(default=16384, metadata={
         "help": "most MB of descriptor windows written to temporary files (TMPDIR, deleted after the stage) "
                 "instead of more passes of the extractor over the views; 0: never"})
+    max_passes: int = field(default=4, metadata={
+        "help": "most passes of the extractor over the views (registration's included) that the descriptor "
+                "windows may cost when they fit neither in memory_mb nor in temporary files; a plan of more stops "
+                "the build before registration"})
 
     def __post_init__(self) -> None:
         if self.enabled is not None and not isinstance(self.enabled, bool):
             raise InvalidConfigError(f"enabled = {self.enabled!r} must be True, False or None (auto)")
-        check_integers(self, {"views": 1, "radius": 1, "min_views": 2, "memory_mb": 1, "spill_mb": 0})
+        check_integers(self, {"views": 1, "radius": 1, "min_views": 2, "memory_mb": 1, "spill_mb": 0,
+                              "max_passes": 1})
         for name in ("min_score", "max_residual", "move_scale"):
             check_number(self, name, 0.0, math.inf, "a finite number > 0", above_low=True)
 
@@ -113,7 +128,8 @@ def refine_points(
     coefficients = softmax_weights(weight_sets)
     xyz, sums, pixels = means.double().clone(), descriptor_sums.clone(), pixels.double().clone()
     moved = torch.zeros(len(means), dtype=torch.bool, device=means.device)
-    record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0}
+    record = {"before": [], "after": [], "searched_pairs": 0, "found_pairs": 0, "triangulable_points": 0,
+              "triangulated_points": 0}
     cameras = view_tensors(views, xyz.device)
     passes, spilled = 1, sum(cache.size_bytes() for cache in caches if cache.spill is not None)
     spare = None
@@ -133,6 +149,7 @@ def refine_points(
         "points": len(means), "points_moved": int(moved.sum()), "window_chunks": len(caches),
         "spilled_mb": round(spilled / 2**20, 1), "passes_over_views": passes,
         "searched_pairs": record["searched_pairs"], "found_pairs": record["found_pairs"],
+        "triangulable_points": record["triangulable_points"], "triangulated_points": record["triangulated_points"],
         "displacement_median": float(np.median(displacement)) if len(displacement) else 0.0,
         "displacement_p90": float(np.percentile(displacement, 90)) if len(displacement) else 0.0,
         "residual_px_before_median": float(np.median(before)) if len(before) else 0.0,
@@ -163,7 +180,10 @@ def _refine_chunk(cache, weight_sets, coefficients, extents, settings, cameras, 
     record["found_pairs"] += int(found.sum())
     # 2. points with enough observations, padded to (N, V)
     count = torch.zeros(len(xyz), dtype=torch.long, device=device).index_add_(0, rows, found.long())
+    valid = torch.zeros(len(xyz), dtype=torch.long, device=device).index_add_(0, rows, torch.ones_like(rows))
+    record["triangulable_points"] += int((valid >= settings.min_views).sum())
     candidates = torch.nonzero(count >= settings.min_views)[:, 0]
+    record["triangulated_points"] += len(candidates)
     if not len(candidates):
         return
     slot = torch.full((len(xyz),), -1, dtype=torch.long, device=device)
@@ -245,3 +265,21 @@ def _retrack(weight_sets, views, cameras, targets, new_point, pixels) -> None:
     ahead = depth > 0
     entries, projected = entries[ahead], projected[ahead]
     pixels[entries] = torch.minimum(projected.clamp(min=0.0), size[view_ids[ahead]])
+
+
+def images_mismatch(stats: dict | None) -> str | None:
+    """The numbers, in words, when the stage's ``stats`` (``RefinedPoints.stats``) say that the training images do
+    not show the scene of the COLMAP poses and the Gaussians: fewer than ``MISMATCH_MOVED_SHARE`` of the
+    triangulable points moved (where a point's descriptor is found at random places in its views, their rays
+    meet nowhere); else None, also with fewer than ``MISMATCH_MIN_POINTS`` triangulable points or no stats."""
+    if not stats or stats["triangulable_points"] < MISMATCH_MIN_POINTS:
+        return None
+    moved, triangulable = stats["points_moved"], stats["triangulable_points"]
+    if moved >= MISMATCH_MOVED_SHARE * triangulable:
+        return None
+    return (
+        f"the point refinement could move only {moved} of the {triangulable} map points seen in enough views to be "
+        f"triangulated ({moved / triangulable:.1%}, under {MISMATCH_MOVED_SHARE:.0%}): their descriptors were "
+        f"found in {stats['found_pairs']} of the {stats['searched_pairs']} searched windows, and the rays met "
+        f"within the residual bound for {moved} of the {stats['triangulated_points']} points found in enough views"
+    )

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from .. import logger
-from ..errors import ExtractorError
+from ..errors import ExtractorError, InvalidConfigError
 from ..progress import progress
 from ..query.refine import window_corners
 from ..views import View, project_to_view
@@ -265,16 +265,19 @@ def channels_last(dense: torch.Tensor) -> torch.Tensor:
 
 def make_caches(
     weight_sets: WeightSets, means: torch.Tensor, views: Sequence[View], dim: int, *, views_per_point: int,
-    radius: int, memory_mb: int, spill_mb: int, spill_dir: Path | None = None,
+    radius: int, memory_mb: int, spill_mb: int, spill_dir: Path | None = None, max_passes: int | None = None,
 ) -> list[WindowCache]:
     """One (unfilled, unallocated) cache of ``dim``-dimensional windows of radius ``radius`` per chunk of the
     valid searched pairs (``searched_pairs`` with ``views_per_point`` views a point), each within ``memory_mb``
     (one empty cache where no pair is valid). With ``spill_dir`` the caches after the first spill to files there,
-    in order, while they fit in ``spill_mb`` and leave ``SPILL_MARGIN_MB`` of its disk free; when the disk is what
-    stops them, a warning says how many chunks that leaves to cost a pass of the extractor each."""
+    in order, while they fit in ``spill_mb`` and leave ``SPILL_MARGIN_MB`` of its disk free. The plan
+    (``passes_over_views``) is checked before any pass: InvalidConfigError when it makes more than ``max_passes``
+    passes of the extractor over the views (None: no limit), else a warning with their number when the disk,
+    not ``spill_mb``, is what makes them."""
     pairs = searched_pairs(weight_sets, means, views, views_per_point, radius)
     bounds = chunk_bounds(pairs, WindowCache.pair_bytes(radius, dim), memory_mb) or [(0, 0)]
     caches = [WindowCache(pairs[a:b], views, radius, dim) for a, b in bounds]
+    free_mb = None
     if spill_dir is not None:
         free_mb = shutil.disk_usage(spill_dir).free // 2**20
         room = min(spill_mb, free_mb - SPILL_MARGIN_MB) * 2**20
@@ -283,13 +286,46 @@ def make_caches(
             if room < 0:
                 break
             cache.spill = Path(spill_dir) / f"windows-{index}.f16"
-        passes = sum(cache.spill is None for cache in caches[1:])
-        if passes and free_mb - SPILL_MARGIN_MB < spill_mb:  # the disk, not the setting, is the limit
-            logger.warning(
-                "point refinement: %d of the %d window chunks do not fit in %s (%d MB free, %d MB of them kept "
-                "free): each costs one more pass of the extractor over its views; give TMPDIR a disk with room, or "
-                "raise refine_points.memory_mb", passes, len(caches), spill_dir, free_mb, SPILL_MARGIN_MB)
+    passes = passes_over_views(caches)
+    if passes == 1:
+        return caches
+    cause, fix = pass_cause(caches, memory_mb, spill_mb, spill_dir, free_mb)
+    if max_passes is not None and passes > max_passes:
+        raise InvalidConfigError(
+            f"point refinement: {cause}, so the extractor would pass over the views {passes} times, more than "
+            f"refine_points.max_passes = {max_passes}: {fix}, or pass --refine-points-max-passes {passes} to "
+            "make the passes"
+        )
+    if spill_dir is not None and free_mb - SPILL_MARGIN_MB < spill_mb:  # the disk, not the setting, is the limit
+        logger.warning("point refinement: %s, so the extractor passes over the views %d times: %s", cause, passes,
+                       fix)
     return caches
+
+
+def passes_over_views(caches: Sequence[WindowCache]) -> int:
+    """The extractor's passes over the views that ``caches`` cost: registration's, and one for each cache after
+    the first that is not spilled (``make_caches``)."""
+    return 1 + sum(cache.spill is None for cache in caches[1:])
+
+
+def pass_cause(caches: Sequence[WindowCache], memory_mb: int, spill_mb: int, spill_dir: Path | None,
+               free_mb: int | None) -> tuple[str, str]:
+    """Why ``caches`` cost more than one pass and the fix, in words: their chunks against the memory budget, and
+    what holds the chunks after the first back from the disk (no temporary folder, ``spill_mb``, or the free
+    space of ``spill_dir``, ``free_mb`` MB)."""
+    unspilled = passes_over_views(caches) - 1
+    total_mb = math.ceil(sum(cache.size_bytes() for cache in caches) / 2**20)
+    chunks = f"the descriptor windows take {total_mb} MB: {len(caches)} chunks of refine_points.memory_mb = {memory_mb}"
+    beyond_mb = math.ceil(sum(cache.size_bytes() for cache in caches[1:]) / 2**20)
+    memory = f"raise --refine-points-memory-mb (all of them fit in {total_mb} MB)"
+    if spill_dir is None:
+        return f"{chunks}, and no temporary files for the {unspilled} after the first", memory
+    if free_mb - SPILL_MARGIN_MB < spill_mb:
+        return (f"{chunks}, {unspilled} of them not fitting in {spill_dir} ({free_mb} MB free, {SPILL_MARGIN_MB} MB "
+                "of them kept free)",
+                f"give TMPDIR a disk with {beyond_mb + SPILL_MARGIN_MB} MB free or {memory}")
+    return (f"{chunks}, {unspilled} of them beyond refine_points.spill_mb = {spill_mb}",
+            f"raise --refine-points-spill-mb to {beyond_mb} or {memory}")
 
 
 def registration_hook(caches: Sequence[WindowCache]) -> DenseHook:

@@ -32,13 +32,13 @@ from ..adapters.images import check_images
 from ..adapters.map_io import BUILD_FILE, map_folder_bytes, write_map
 from ..adapters.outputs import check_output, check_room
 from ..baselines import SELECTORS
-from ..build.refine_points import RefinePointsSettings, refine_points
+from ..build.refine_points import RefinePointsSettings, images_mismatch, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
 from ..build.window_cache import make_caches, registration_hook
 from ..config import PRESETS, BuildConfig, LocalizerConfig, RunSettings
 from ..devices import resolve_device
-from ..errors import FrameMismatchError, InvalidConfigError, InvalidGaussiansError
+from ..errors import FrameMismatchError, ImageMismatchError, InvalidConfigError, InvalidGaussiansError
 from ..executors import Executor
 from ..features import Extractor, get_extractor
 from ..features.base import MIN_IMAGE_SIZE
@@ -100,7 +100,7 @@ def map_from_selection(
         clock = time.perf_counter()
         caches = [] if refine is None else make_caches(
             sets, means, views, extractor.dim, views_per_point=refine.views, radius=refine.radius,
-            memory_mb=refine.memory_mb, spill_mb=refine.spill_mb, spill_dir=spill_dir)
+            memory_mb=refine.memory_mb, spill_mb=refine.spill_mb, spill_dir=spill_dir, max_passes=refine.max_passes)
         making = time.perf_counter() - clock
         clock = time.perf_counter()
         if executor is None:
@@ -261,6 +261,16 @@ def build_map(
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
+    mismatch = images_mismatch(gsff_map.stats.get("point_refinement"))
+    if mismatch and not config.allow_mismatched_images:
+        raise ImageMismatchError(
+            f"{out_dir} is not written: the images of {images_dir} do not look like the photos of the COLMAP model "
+            f"{colmap_dir}: {mismatch}. Give --images the folder of the photos the model was made from (the same "
+            "names for the same photos), or pass --allow-mismatched-images to write the map anyway"
+        )
+    if mismatch:
+        logger.warning("the training images do not look like the photos of the COLMAP model: %s", mismatch)
+        gsff_map.stats["image_mismatch"] = mismatch
     write_map(gsff_map, out_dir, overwrite=run.overwrite)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
