@@ -206,7 +206,10 @@ def build_map(
     ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
     stages as Ray tasks (``ray_backend.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
     map is the single-process one (descriptors within float32 rounding).
-    Every input and the output are checked before any heavy work (``check_inputs``).
+    Every input and the output are checked before any heavy work (``check_inputs``); the map folder's room and the
+    point refinement's window plan after the selection, before registration; the training images against the
+    model after the point refinement (``build.refine_points.images_mismatch``: ImageMismatchError, nothing
+    written, unless ``config.allow_mismatched_images``).
     """
     start = time.perf_counter()
     config = config or BuildConfig()
