@@ -46,7 +46,7 @@ from .register import softmax_weights
 from .triangulation import project, residuals, triangulate, view_tensors, window_bilinear
 from .window_cache import CHUNK_POINTS, WindowCache
 
-MISMATCH_MOVED_SHARE = 0.1
+MISMATCH_MOVED_SHARE = 0.15
 """``images_mismatch``: the share of the triangulable points moved below which the training images are called
 mismatched (right and wrong images measured in docs/RESULTS.md)."""
 MISMATCH_MIN_POINTS = 100
