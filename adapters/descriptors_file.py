@@ -8,6 +8,8 @@ before the codecs). Datasets:
   ``xyz_offsets (M,3) float32`` (positions = origin + offsets), and losslessly narrowed and gzip-compressed
   ``point3D_ids (M,) uint32``, ``parent_ids (M,) int32`` (int64 where the values need it), ``scores (M,)
   float32``, ``rgb (M,3) uint8``.
+- either layout, when the map has an inverted-file index (``query.coarse.CoarseQuantizer``): ``ivf_centroids (L,D)
+  float32`` and gzip-compressed ``ivf_lists (M,) int32``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import numpy as np
 from ..codec import FLOAT16, Encoding, check_codec, unit_rows
 from ..errors import MapFormatError
 from ..gsff_map import GSFFMap
+from ..query.coarse import CoarseQuantizer
 
 PER_POINT = ("point3D_ids", "scores", "parent_ids", "rgb")
 """Datasets of one row per point in every layout, beside positions and descriptors."""
@@ -55,20 +58,38 @@ def write_descriptors(path: Path, gsff_map: GSFFMap, format_version: int) -> Non
             f.create_dataset("parent_ids", data=_narrow(gsff_map.parent_ids, np.int32), **PACKED)
             f.create_dataset("scores", data=gsff_map.scores, **PACKED)
             f.create_dataset("rgb", data=gsff_map.rgb, **PACKED)
+        if gsff_map.coarse is not None:
+            f.create_dataset("ivf_centroids", data=gsff_map.coarse.centroids)
+            f.create_dataset("ivf_lists", data=gsff_map.coarse.lists, **PACKED)
         f.attrs["format_version"] = format_version
         f.attrs["extractor"] = gsff_map.extractor
         f.attrs["max_size"] = gsff_map.max_size
 
 
+def read_coarse(f: h5py.File, path: Path) -> CoarseQuantizer | None:
+    """The inverted-file index stored in the open ``descriptors.h5`` ``f``, or None; one that does not hold
+    together raises MapFormatError."""
+    if "ivf_centroids" not in f and "ivf_lists" not in f:
+        return None
+    try:
+        if "ivf_centroids" not in f or "ivf_lists" not in f:
+            raise MapFormatError("inverted-file index: ivf_centroids and ivf_lists must both be stored")
+        return CoarseQuantizer(f["ivf_centroids"][()], f["ivf_lists"][()])
+    except MapFormatError as error:
+        raise MapFormatError(f"{path}: {error}; write the map again with gsff compress (--ivf-lists N to index it, "
+                             f"0 to drop the index)") from error
+
+
 def read_descriptors(f: h5py.File, path: Path) -> tuple[dict, Encoding | None]:
     """The open ``descriptors.h5`` ``f`` at ``path`` as ``(arrays, encoding)``: ``arrays`` holds ``point3D_ids``,
-    ``scores``, ``parent_ids``, ``rgb`` as stored, ``xyz (M,3) float64`` and ``descriptors (M,D) float32`` unit
-    rows (decoded for a pqN codec). An unknown codec, codebooks that do not fit the codes, or a wrong shape raise
-    MapFormatError; a missing dataset KeyError."""
+    ``scores``, ``parent_ids``, ``rgb`` as stored, ``xyz (M,3) float64``, ``descriptors (M,D) float32`` unit
+    rows (decoded for a pqN codec) and ``coarse`` (``read_coarse``). An unknown codec, codebooks that do not fit
+    the codes, or a wrong shape raise MapFormatError; a missing dataset KeyError."""
     codec = f.attrs.get("codec", FLOAT16)
     codec = codec.decode() if isinstance(codec, bytes) else str(codec)
     check_codec(codec, f"{path}: codec")
     arrays = {name: f[name][()] for name in PER_POINT}
+    arrays["coarse"] = read_coarse(f, path)
     if codec == FLOAT16:
         return {**arrays, "xyz": f["xyz"][()], "descriptors": unit_rows(f["descriptors"][()])}, None
     try:

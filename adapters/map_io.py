@@ -346,6 +346,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
             views=_read_views(rec, record),
             observations=_read_observations(rec, features_path, point_ids) if with_tracks else None,
             encoding=encoding,
+            coarse=arrays["coarse"],
             config=record.get("config", {}),
             stats=record.get("stats", {}),
         )

@@ -22,6 +22,7 @@ from .build.select import METHODS, SelectSettings
 from .build.split import SplitSettings
 from .errors import InvalidConfigError
 from .features import BACKENDS, PRECISIONS
+from .query.coarse import AUTO_MIN_POINTS, MATCHERS
 from .query.refine import MAX_POINTS
 from .settings import check_choice, check_integers, check_number, nested_class, replace_knobs
 
@@ -143,6 +144,11 @@ class LocalizerConfig:
     num_keypoints: int = field(default=2048, metadata={"help": "query keypoints"})
     match_threshold: float = field(default=0.0, metadata={"help": "minimum cosine of a match, in [-1, 1]"})
     mutual: bool = field(default=False, metadata={"help": "keep mutual nearest neighbours only"})
+    matcher: str = field(default="auto", metadata={
+        "help": f"exact (brute force), ivf (the map's inverted-file index, trained at load if it stores none) or auto "
+                f"(ivf for maps of at least {AUTO_MIN_POINTS} points that store an index, else exact)",
+        "choices": MATCHERS})
+    nprobe: int = field(default=16, metadata={"help": "ivf: inverted lists searched per query keypoint"})
     ransac_max_error: float = field(default=12.0, metadata={"help": "RANSAC threshold in px at a 640 px longest edge"})
     min_trials: int = field(default=1000, metadata={"help": "least RANSAC trials"})
     max_trials: int = field(default=100000, metadata={"help": "most RANSAC trials"})
@@ -178,7 +184,7 @@ class LocalizerConfig:
         "help": "gate: largest camera-centre move from the first pose to the refined one, per median inlier depth"})
 
     def __post_init__(self) -> None:
-        check_integers(self, {"num_keypoints": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
+        check_integers(self, {"num_keypoints": 1, "nprobe": 1, "min_trials": 1, "max_trials": 1, "refine_iterations": 0,
                               "refine_radius": 1, "refine_max_points": 1, "seed": None, "min_inliers": 0,
                               "min_refined_inliers": 0})
         if self.max_trials < self.min_trials:
@@ -191,6 +197,7 @@ class LocalizerConfig:
         if not 0 < self.confidence < 1:
             raise InvalidConfigError(f"confidence = {self.confidence!r} must be in (0, 1)")
         check_choice(self, "feature_backend", BACKENDS)
+        check_choice(self, "matcher", MATCHERS)
 
     @staticmethod
     def preset(name: str, **overrides: Any) -> LocalizerConfig:

@@ -14,6 +14,7 @@ import torch
 
 from .codec import FLOAT16, Encoding
 from .errors import MapFormatError
+from .query.coarse import CoarseQuantizer
 from .query.match import MapDescriptors, prepare_map
 from .views import View
 
@@ -118,6 +119,7 @@ class GSFFMap:
     - ``encoding``: how the points are stored when the codec is a product quantizer (``codec.Encoding``: codes,
       codebooks, the positions' origin; then ``descriptors`` are its decoded rows and ``xyz`` its stored
       positions), or None for the ``float16`` codec.
+    - ``coarse``: the inverted lists of the approximate matcher (``query.coarse.CoarseQuantizer``), or None.
     - ``config``, ``stats``: JSON-able build configuration and statistics (saved to ``build.json``).
     """
 
@@ -132,6 +134,7 @@ class GSFFMap:
     views: list[View] = field(default_factory=list)
     observations: Observations | None = None
     encoding: Encoding | None = None
+    coarse: CoarseQuantizer | None = None
     config: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -192,6 +195,11 @@ class GSFFMap:
             raise MapFormatError(
                 f"GSFFMap.encoding: codes of {len(self.encoding)} points of {self.encoding.dim}-D descriptors, the "
                 f"map has {len(self)} points of {self.descriptor_dim}-D descriptors"
+            )
+        if self.coarse is not None and (len(self.coarse.lists) != len(self) or self.coarse.dim != self.descriptor_dim):
+            raise MapFormatError(
+                f"GSFFMap.coarse: an inverted-file index of {len(self.coarse.lists)} points of {self.coarse.dim}-D "
+                f"centroids, the map has {len(self)} points of {self.descriptor_dim}-D descriptors"
             )
         obs = self.observations
         if obs is None:

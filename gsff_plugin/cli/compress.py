@@ -17,18 +17,22 @@ def register(subparsers) -> None:
 
 
 def add_settings(parser) -> None:
-    """``--descriptors`` (``codec.CODECS``), ``--seed`` and ``--overwrite``."""
+    """``--descriptors`` (``codec.CODECS``), ``--seed``, ``--ivf-lists`` and ``--overwrite``."""
     from ..codec import CODECS
 
     parser.add_argument("--descriptors", required=True, choices=CODECS,
                         help="codec to store the descriptors in: float16 (2 bytes per component) or pqN (a product "
                              "quantizer of N bytes per descriptor, trained on the map's descriptors)")
     parser.add_argument("--seed", type=int, help="seed of the codec's k-means (default: the map's select.seed)")
+    parser.add_argument("--ivf-lists", type=int, default=0, metavar="N",
+                        help="also store an inverted-file index of N lists for gsff localize --matcher ivf "
+                             "(0: none; about 4 sqrt(points))")
     add_overwrite_argument(parser, "a map folder (one holding build.json)")
 
 
 def run(args) -> int:
     from ..pipelines.compress import compress_folder
 
-    compress_folder(args.map, args.out, args.descriptors, seed=args.seed, overwrite=args.overwrite)
+    compress_folder(args.map, args.out, args.descriptors, seed=args.seed, overwrite=args.overwrite,
+                    ivf_lists=args.ivf_lists)
     return 0

@@ -3,16 +3,19 @@
 ``compress_folder`` reads the map with its tracks, trains the codec on its descriptors
 (``adapters.quantizer.compress_map``, as a build with ``export.descriptors`` would), and writes a complete map
 folder atomically: ``descriptors.h5`` in the new codec and a new ``build.json``; ``sparse/`` and ``features.h5``
-are copied unchanged.
+are copied unchanged. With ``ivf_lists`` > 0 it also trains the matcher's inverted-file index on the descriptors
+as stored (``adapters.inverted_index.train_coarse``) and stores it in ``descriptors.h5``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
 from ..adapters.atomic import atomic_folder
 from ..adapters.descriptors_file import write_descriptors
+from ..adapters.inverted_index import train_coarse
 from ..adapters.map_io import (
     BUILD_FILE,
     DESCRIPTORS_FILE,
@@ -28,17 +31,19 @@ from ..gsff_map import GSFFMap
 
 
 def compress_folder(map_dir: str | Path, out_dir: str | Path, codec: str, seed: int | None = None,
-                    overwrite: bool = False) -> GSFFMap:
+                    overwrite: bool = False, ivf_lists: int = 0) -> GSFFMap:
     """Write the map folder ``map_dir`` to ``out_dir`` with its descriptors in ``codec`` (``codec.CODECS``);
     returns the map as stored there. ``seed``: the codec's k-means seed (None: the map's ``select.seed``, as its
     build would have used). ``out_dir`` may not exist unless ``overwrite`` (then only a map folder is replaced) and
-    is never ``map_dir`` or inside it."""
+    is never ``map_dir`` or inside it. ``ivf_lists``: lists of the stored inverted-file index (0: none)."""
     map_dir, out_dir = Path(map_dir), Path(out_dir)
     check_output(out_dir, overwrite, marker=BUILD_FILE, inputs=[("map folder", map_dir)], kind="map folder")
     gsff_map = read_map(map_dir)
     if seed is None:
         seed = int(gsff_map.config.get("select", {}).get("seed", 0))
     compressed = compress_map(gsff_map, codec, seed)
+    coarse = train_coarse(compressed.descriptors, ivf_lists, seed) if ivf_lists else None
+    compressed = dataclasses.replace(compressed, coarse=coarse)
     record = build_record(compressed)
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
         shutil.copytree(map_dir / SPARSE_DIR, tmp / SPARSE_DIR)

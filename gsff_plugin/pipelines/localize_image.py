@@ -19,6 +19,7 @@ import torch
 
 from ..adapters.hloc_io import invalid_intrinsics
 from ..adapters.images import read_image, to_tensor
+from ..adapters.inverted_index import match_map
 from ..adapters.pose import estimate_pose
 from ..config import LocalizerConfig
 from ..devices import resolve_device
@@ -26,7 +27,7 @@ from ..errors import GSFFError, InputFileError, UnsupportedCameraError
 from ..features import get_extractor
 from ..gsff_map import GSFFMap
 from ..query.gate import LOW_CONFIDENCE, doubts, pose_change
-from ..query.match import many_to_one_count, match_descriptors
+from ..query.match import many_to_one_count
 from ..query.refine import refine_correspondences
 from ..query.result import LocalizationResult
 from ..views import working_size
@@ -101,8 +102,8 @@ def localize_image(
 
     start = time.perf_counter()
     map_descriptors = gsff_map.descriptors_on(device)
-    matches = match_descriptors(keypoints.descriptors, map_descriptors, threshold=config.match_threshold,
-                                mutual=config.mutual)
+    matches = match_map(keypoints.descriptors, gsff_map, config.matcher, config.nprobe, config.match_threshold,
+                        config.mutual, device)
     match_ms = 1e3 * (time.perf_counter() - start)
     result = LocalizationResult(
         name=name, success=False, cam_from_world=None, num_keypoints=len(keypoints.points),

@@ -250,13 +250,19 @@ def match_descriptors(
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 map rows, got {chunk}")
     search_rows = chunk if map_rows.device.type == "cuda" else CPU_SEARCH_ROWS
-    query_idx, map_idx, scores = _nearest(query, map_descriptors, float(threshold), chunk, search_rows)
-    if mutual and len(map_idx):
-        unique_rows, inverse = torch.unique(map_idx, return_inverse=True)
-        best_query = _best_queries(query, map_rows[unique_rows], max_elements)
-        keep = best_query[inverse] == query_idx
-        query_idx, map_idx, scores = query_idx[keep], map_idx[keep], scores[keep]
-    return Matches(query_idx=query_idx, map_idx=map_idx, scores=scores)
+    matches = Matches(*_nearest(query, map_descriptors, float(threshold), chunk, search_rows))
+    return mutual_only(query, map_rows, matches, max_elements) if mutual else matches
+
+
+def mutual_only(query: torch.Tensor, map_rows: torch.Tensor, matches: Matches, max_elements: int) -> Matches:
+    """The ``matches`` of float32 ``query (Q, D)`` rows to ``map_rows (M, D)`` whose query row is also the nearest
+    query row of its map row (ties: smallest index); products of at most ``max_elements`` entries at a time."""
+    if not len(matches):
+        return matches
+    unique_rows, inverse = torch.unique(matches.map_idx, return_inverse=True)
+    best_query = _best_queries(query, map_rows[unique_rows], max_elements)
+    keep = best_query[inverse] == matches.query_idx
+    return Matches(matches.query_idx[keep], matches.map_idx[keep], matches.scores[keep])
 
 
 def many_to_one_count(map_idx: torch.Tensor) -> int:
