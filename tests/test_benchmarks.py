@@ -23,7 +23,7 @@ SCRIPTS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.stem no
                                                                                         "common"))
 ELSEWHERE = {"device_check": "tests/test_device_check.py"}
 SMOKED = {"accuracy", "aggregation_memory", "compact_maps", "confidence_gate", "distributed", "ground_truth_noise",
-          "hloc_route", "localize", "paired_queries", "raster", "sampling", "splitting", "throughput"}
+          "hloc_route", "localize", "matching_scale", "paired_queries", "raster", "sampling", "splitting", "throughput"}
 pytestmark = pytest.mark.slow
 NUMBER = r"[-+]?\d[\d,]*\.?\d*(?:e[-+]?\d+)?|inf|nan"
 
@@ -217,6 +217,17 @@ def test_localize():
     extraction = re.search(r"feature extraction +disk on cpu, 640x480: detect 2048 (.*) ms, describe 10k points (.*) "
                            r"ms", printed)
     assert all(0 < v < 120_000 for v in numbers(extraction.group(1)) + numbers(extraction.group(2)))
+
+
+def test_matching_scale():
+    printed = run("matching_scale", "--smoke")
+    header, rows = table(printed, "| points ")
+    assert header == ["points", "matcher", "nprobe", "match ms", "recall %", "train s", "load s", "RSS MiB"]
+    assert [row[:3] for row in rows] == [["20,000", "exact", "-"], ["20,000", "ivf 512", "2"],
+                                         ["20,000", "ivf 512", "8"]]
+    recalls = [float(row[4]) for row in rows]
+    assert recalls[0] == 100.0 and 50 <= recalls[1] <= recalls[2] <= 100.0  # more lists probed find more
+    assert all(0 < float(row[3]) < 60_000 and float(row[7]) > 0 for row in rows)
 
 
 @needs_snowmiku
