@@ -46,7 +46,7 @@ class CoarseQuantizer:
 
 MATCHERS = ("exact", "ivf", "auto")
 """The localizer's matchers: brute force, the inverted-file index, or by map (``AUTO_MIN_POINTS``)."""
-AUTO_MIN_POINTS = 500_000
+AUTO_MIN_POINTS = 150_000
 """``auto`` matches with the inverted-file index a map of at least this many points that stores one, else exactly
 (where the two cross over on a CPU: docs/THROUGHPUT.md, "Matching large maps")."""
 
