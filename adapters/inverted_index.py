@@ -106,9 +106,9 @@ def match_ivf(query: torch.Tensor, held: _Index, threshold: float = 0.0, nprobe:
     if num == 0 or len(rows) == 0:
         empty = torch.empty(0, dtype=torch.int64)
         return Matches(empty, empty.clone(), torch.empty(0, dtype=torch.float32))
-    held.index.nprobe = max(1, min(int(nprobe), held.index.nlist))
+    probed = faiss.SearchParametersIVF(nprobe=max(1, min(int(nprobe), held.index.nlist)))
     faiss.omp_set_num_threads(torch.get_num_threads())
-    _, found = held.index.search(query.numpy(), min(RERANK, len(rows)))
+    _, found = held.index.search(query.numpy(), min(RERANK, len(rows)), params=probed)
     found = torch.from_numpy(found)
     width = found.shape[1]
     # Candidates by map index (a missing one, -1, last), then the first of the best scores: ties to the smallest.
