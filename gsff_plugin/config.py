@@ -21,7 +21,7 @@ from .build.register import RegisterSettings
 from .build.select import METHODS, SelectSettings
 from .build.split import SplitSettings
 from .errors import InvalidConfigError
-from .features import BACKENDS, PRECISIONS
+from .features import BACKEND_HELP, BACKENDS, PRECISIONS
 from .query.coarse import AUTO_MIN_POINTS, MATCHERS
 from .query.refine import MAX_POINTS
 from .settings import check_choice, check_integers, check_number, nested_class, replace_knobs
@@ -170,11 +170,7 @@ class LocalizerConfig:
         "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 for DISK on a CPU with AMX, else "
                 "float32; speed and accuracy of each: docs/THROUGHPUT.md)",
         "choices": PRECISIONS})
-    feature_backend: str = field(default="torch", metadata={
-        "help": "what runs the feature network: torch, onnxruntime (DISK's ONNX export on the CPU in float32; pip "
-                "install onnxruntime onnx; the export is cached in $GSFF_CACHE_DIR or the user's cache folder), or "
-                "auto (onnxruntime where it runs and is installed, else torch; docs/THROUGHPUT.md)",
-        "choices": BACKENDS})
+    feature_backend: str = field(default="torch", metadata={"help": BACKEND_HELP, "choices": BACKENDS})
     confidence_gate: bool = field(default=True, metadata={
         "help": "judge every pose by the thresholds below (--no-confidence-gate: every pose PnP finds is returned)"})
     min_inliers: int = field(default=70, metadata={"help": "gate: fewest RANSAC inliers of the first pose"})

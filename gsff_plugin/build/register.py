@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from ..errors import InputFileError, InvalidConfigError
-from ..features import BACKENDS, DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
+from ..features import BACKEND_HELP, BACKENDS, DEFAULT_EXTRACTOR, PRECISIONS, available_extractors
 from ..features.base import MIN_IMAGE_SIZE, sample_dense
 from ..progress import progress
 from ..settings import check_choice, check_integers
@@ -59,11 +59,7 @@ class RegisterSettings:
         "help": "extractor arithmetic: float32, bfloat16, or auto (bfloat16 where the extractor offers it on a "
                 "CPU with AMX, DISK; else float32)",
         "choices": PRECISIONS})
-    feature_backend: str = field(default="torch", metadata={
-        "help": "what runs the feature network: torch, onnxruntime (DISK's ONNX export on the CPU in float32; pip "
-                "install onnxruntime onnx; the export is cached in $GSFF_CACHE_DIR or the user's cache folder), or "
-                "auto (onnxruntime where it runs and is installed, else torch; docs/THROUGHPUT.md)",
-        "choices": BACKENDS})
+    feature_backend: str = field(default="torch", metadata={"help": BACKEND_HELP, "choices": BACKENDS})
     max_size: int = field(default=640, metadata={"help": "longest image edge of the working resolution, px"})
 
     def __post_init__(self) -> None:

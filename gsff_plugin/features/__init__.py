@@ -13,10 +13,11 @@ Shipped: "disk" (the default), "aliked-n16", "aliked-t16" and "aliked-n32"; thei
 from __future__ import annotations
 
 from . import aliked, disk  # noqa: F401  (register the shipped extractors)
-from .base import BACKENDS, PRECISIONS, Extractor, Keypoints, fast_bfloat16_cpu
+from .base import BACKEND_HELP, BACKENDS, PRECISIONS, Extractor, Keypoints, fast_bfloat16_cpu
 from .registry import DEFAULT_EXTRACTOR, available_extractors, clear_cache, get_extractor, register_extractor
 
 __all__ = [
+    "BACKEND_HELP",
     "BACKENDS",
     "DEFAULT_EXTRACTOR",
     "PRECISIONS",

@@ -28,6 +28,12 @@ BACKENDS = ("torch", "onnxruntime", "auto")
 """What runs an extractor's network: "torch" (the reference, and the only one on a GPU); "onnxruntime" (its ONNX
 export run by ONNX Runtime on the CPU, float32, where the extractor offers it: ``features.onnx``); "auto" is
 "onnxruntime" where that is offered, installed, the device a CPU and the precision float32, else "torch"."""
+BACKEND_HELP = (
+    "what runs the feature network: torch, onnxruntime (DISK's ONNX export on the CPU in float32; pip install "
+    "onnxruntime onnx; the export is cached in $GSFF_CACHE_DIR or the user's cache folder), or auto (onnxruntime "
+    "where it runs and is installed, else torch; docs/THROUGHPUT.md)"
+)
+"""The help line of the build's and the localizer's ``feature_backend`` setting."""
 
 
 def fast_bfloat16_cpu() -> bool:
