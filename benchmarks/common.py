@@ -95,6 +95,13 @@ def ms(seconds: Sequence[float]) -> str:
     return f"{1e3 * statistics.median(seconds):7.1f} ({1e3 * min(seconds):6.1f})"
 
 
+def path_mb(path: Path) -> float:
+    """MB (10^6 bytes) a file takes, or every file under a folder."""
+    if not path.is_dir():
+        return path.stat().st_size / 1e6
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 1e6
+
+
 def rss() -> int:
     """This process's resident memory now, bytes."""
     return 1024 * resident_kib("VmRSS")

@@ -32,7 +32,7 @@ from gsff_plugin.adapters.real_scenes import read_scene
 from gsff_plugin.eval.metrics import compute_errors
 from gsff_plugin.eval.paired import compare_paired
 
-from benchmarks.common import markdown_table, prepare, synthetic
+from benchmarks.common import markdown_table, path_mb, prepare, synthetic
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import BuildConfig, LocalizerConfig, RunSettings
 from gsff_plugin.pipelines.build import build_map
@@ -42,10 +42,6 @@ from gsff_plugin.pipelines.localize_image import localize_image
 STAGES = ("extract_ms", "match_ms", "pnp_ms", "refine_ms")
 SMOKE_SCENE = {"num_query": 2}
 """The smoke run's scene: the tiny room with 2 queries."""
-
-
-def folder_mb(folder: Path) -> float:
-    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e6
 
 
 def variants(maps: dict[str, Path], codecs: list[str], work: Path) -> dict[tuple[str, str], Path]:
@@ -98,7 +94,7 @@ def report(records: dict, folders: dict, names: list[str], versus: str | None) -
             f"{built['cosine_median']:.3f} / {built['cosine_p10']:.3f}")
         reference = np.array([records[label, "float16"][n]["t"] for n in names]) if (
             label, "float16") in records else None
-        row = [label, codec, f"{(folder / DESCRIPTORS_FILE).stat().st_size / 1e6:.3f}", f"{folder_mb(folder):.1f}",
+        row = [label, codec, f"{(folder / DESCRIPTORS_FILE).stat().st_size / 1e6:.3f}", f"{path_mb(folder):.1f}",
                cosines, f"{np.median(t):.2f} / {np.median(r):.3f}", f"{100 * np.mean((t < 5) & (r < 5)):.1f}",
                f"{100 * np.mean((t < 25) & (r < 2)):.1f}",
                f"{np.median([records[label, codec][n]['ms'] for n in names]):.0f}",

@@ -38,7 +38,7 @@ from gsff_plugin.adapters.synthetic_io import write_scene
 from gsff_plugin.eval.metrics import compute_errors
 from gsff_plugin.eval.paired import compare_paired
 
-from benchmarks.common import CHECKOUT, add_data_argument, markdown_table
+from benchmarks.common import CHECKOUT, add_data_argument, markdown_table, path_mb
 from benchmarks.paired_queries import query_names
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import BuildConfig, RunSettings
@@ -93,7 +93,7 @@ def snowmiku_queries(data: Path, which: str, maps: list[Path], work: Path) -> Qu
 def scene_queries(scene_dir: Path) -> Queries:
     """A scene folder's queries (``queries_with_intrinsics.txt``, ``queries_gt.txt``, ``images/``)."""
     scene = read_scene(scene_dir)
-    return Queries([name for name, _ in scene.query_list()], scene.root / "queries_with_intrinsics.txt",
+    return Queries([name for name, _ in scene.query_list()], scene.queries,
                    scene.images_dir, scene.gt_poses())
 
 
@@ -138,11 +138,7 @@ def run_folder(map_dir: Path, query_features: Path) -> str:
 
 def folder_mb(map_dir: Path) -> dict[str, float]:
     """MB (10^6 bytes) of the map folder's files hloc and gsff read, and of the whole folder."""
-    def size(path: Path) -> int:
-        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
-
-    sizes = {label: size(map_dir / name) / 1e6 for label, name in FOLDER_FILES.items()}
-    return {**sizes, "folder": size(map_dir) / 1e6}
+    return {**{label: path_mb(map_dir / name) for label, name in FOLDER_FILES.items()}, "folder": path_mb(map_dir)}
 
 
 def sfm_map_of(map_dir: Path, work: Path) -> Path:

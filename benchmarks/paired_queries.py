@@ -29,6 +29,7 @@ from gsff_plugin.adapters import read_image
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.eval.metrics import compute_errors
+from gsff_plugin.eval.paired import compare_paired
 
 from benchmarks.common import add_data_argument
 from gsff_plugin.cli.threads import apply_thread_policy
@@ -112,11 +113,11 @@ def report(records: dict, queries: list[str]) -> list[str]:
     reference, *others = table
     for label in others:
         a, b = table[reference]["t"], table[label]["t"]
-        log_ratio = np.log(b / a)[np.isfinite(np.log(b / a))]
+        paired = compare_paired(a, b)
         lines.append(f"{label} against {reference} ({len(queries)} queries): lower translation error on "
-                     f"{int((b < a).sum())}, higher on {int((b > a).sum())}; rotation lower on "
-                     f"{int((table[label]['r'] < table[reference]['r']).sum())}; median ratio "
-                     f"{np.median(b) / np.median(a):.3f}; median per-query log ratio {np.median(log_ratio):+.3f}")
+                     f"{paired.wins}, higher on {paired.losses}; rotation lower on "
+                     f"{compare_paired(table[reference]['r'], table[label]['r']).wins}; median ratio "
+                     f"{np.median(b) / np.median(a):.3f}; median per-query log ratio {paired.median_log_ratio:+.3f}")
     return lines
 
 
