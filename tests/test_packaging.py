@@ -1,5 +1,6 @@
 """The distribution maps adapters/ and eval/ to gsff_plugin.adapters / gsff_plugin.eval in every install mode."""
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -20,9 +21,15 @@ def test_editable_install_maps_subpackages():
 
 @pytest.mark.slow
 def test_wheel_holds_subpackages_and_imports_from_a_normal_install(tmp_path):
+    # built from a copy of the sources, so setuptools' build/ folder is not left in the checkout
+    source = tmp_path / "source"
+    top_level_outputs = {ROOT / "build", ROOT / "dist"}
+    shutil.copytree(ROOT, source, ignore=lambda folder, names: [
+        name for name in names if name.startswith(".") or name.endswith(".egg-info") or name == "__pycache__"
+        or Path(folder, name) in top_level_outputs])
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
-         str(ROOT)],
+         str(source)],
         check=True,
     )
     (wheel,) = tmp_path.glob("gsff_plugin-*.whl")
