@@ -4,7 +4,8 @@ Layout (``FORMAT_VERSION`` 1), everything at the map's working resolution:
 - ``sparse/``: COLMAP binary model. One PINHOLE camera per distinct (K, width, height); image id = view
   index + 1, named as the view. Image keypoints are the argmax pixels (COLMAP convention) of the map points
   seen in that view, ordered by map row; points3D are the map points (ids = ``point_ids``, xyz, rgb) with one
-  track element per observation (a build's ``export.track_views`` keeps each point's strongest views).
+  track element per observation (a build's ``export.track_views``, or ``gsff compress --track-views``, keeps
+  each point's strongest views; ``hloc_export`` writes and reads ``sparse/`` and ``features.h5``).
 - ``descriptors.h5``: the points in the map's descriptor codec (``adapters.descriptors_file``): attrs
   ``format_version``, ``extractor``, ``max_size``, ``codec`` (absent: ``float16``); for ``float16`` datasets
   ``point3D_ids (M,) int64``, ``xyz (M,3) float64``, ``descriptors (M,D) float16``, ``scores (M,) float32``,
@@ -31,21 +32,18 @@ import pycolmap
 
 from .. import __version__, logger
 from ..errors import MapFormatError
-from ..gsff_map import GSFFMap, Observations
+from ..gsff_map import GSFFMap
 from ..views import View
 from .atomic import atomic_folder
 from .colmap import pose_matrix
 from .descriptors_file import read_descriptors, write_descriptors
+from .hloc_export import FEATURES_FILE, SPARSE_DIR, read_tracks, write_export
 from .outputs import check_output
 
 FORMAT_VERSION = 1
-SPARSE_DIR = "sparse"
 DESCRIPTORS_FILE = "descriptors.h5"
-FEATURES_FILE = "features.h5"
 BUILD_FILE = "build.json"
 SPARSE_FILES = ("cameras.bin", "images.bin", "points3D.bin")
-HLOC_OFFSET = 0.5
-"""hloc keypoint = COLMAP pixel coordinate - 0.5."""
 
 
 def _json_default(value):
@@ -56,65 +54,6 @@ def _json_default(value):
     if isinstance(value, Path):
         return str(value)
     raise TypeError(f"build.json: cannot store a {type(value).__name__} ({value!r}); use JSON-able values")
-
-
-def _keypoint_indices(observations: Observations, num_views: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per entry, its index among its view's keypoints (ordered by map row), and each view's entry order."""
-    order = np.argsort(observations.view_ids, kind="stable")
-    counts = np.bincount(observations.view_ids, minlength=num_views)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    index = np.empty(len(observations), dtype=np.int64)
-    index[order] = np.arange(len(observations)) - np.repeat(starts, counts)
-    return index, np.split(order, np.cumsum(counts)[:-1])
-
-
-def _pinhole_params(view: View) -> tuple[float, float, float, float]:
-    K = np.asarray(view.K, dtype=np.float64)
-    if K[0, 1] != 0 or np.any(K[1, :1] != 0) or np.any(K[2] != (0, 0, 1)):
-        raise MapFormatError(
-            f"view {view.name}: K {K.tolist()} is not a pinhole matrix (no skew, last row 0 0 1)"
-        )
-    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
-
-
-def _build_reconstruction(
-    gsff_map: GSFFMap, kp_index: np.ndarray, view_entries: list
-) -> pycolmap.Reconstruction:
-    obs = gsff_map.observations
-    rec = pycolmap.Reconstruction()
-    camera_ids: dict[tuple, int] = {}
-    for image_id, (view, entries) in enumerate(zip(gsff_map.views, view_entries, strict=True), start=1):
-        key = (*_pinhole_params(view), view.width, view.height)
-        if key not in camera_ids:
-            camera = pycolmap.Camera(model="PINHOLE", width=view.width, height=view.height, params=key[:4])
-            camera.camera_id = camera_ids[key] = len(camera_ids) + 1
-            rec.add_camera_with_trivial_rig(camera)
-        image = pycolmap.Image(
-            name=view.name, camera_id=camera_ids[key], image_id=image_id, keypoints=obs.pixels_xy[entries]
-        )
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.asarray(view.cam_from_world)[:3, :4]))
-    image_ids = (obs.view_ids + 1).tolist()
-    kp_list = kp_index.tolist()
-    offsets = obs.offsets.tolist()
-    for row, point_id in enumerate(gsff_map.point_ids.tolist()):
-        track = pycolmap.Track(
-            [pycolmap.TrackElement(image_ids[e], kp_list[e]) for e in range(offsets[row], offsets[row + 1])]
-        )
-        point = pycolmap.Point3D(xyz=gsff_map.xyz[row], track=track, color=gsff_map.rgb[row])
-        rec.add_point3D_with_id(point_id, point)
-    return rec
-
-
-def _write_features(path: Path, gsff_map: GSFFMap, view_entries: list) -> None:
-    obs = gsff_map.observations
-    rows = obs.point_rows
-    with h5py.File(path, "w") as f:
-        for view, entries in zip(gsff_map.views, view_entries, strict=True):
-            group = f.create_group(view.name)
-            group.create_dataset("keypoints", data=(obs.pixels_xy[entries] - HLOC_OFFSET).astype(np.float32))
-            group.create_dataset("descriptors", data=gsff_map.descriptors[rows[entries]].T.astype(np.float16))
-            group.create_dataset("scores", data=obs.weights[entries])
-            group.create_dataset("image_size", data=np.array([view.width, view.height], dtype=np.int64))
 
 
 def build_record(gsff_map: GSFFMap) -> str:
@@ -167,13 +106,9 @@ def write_map(gsff_map: GSFFMap, out_dir: str | Path, overwrite: bool = False,
         )
     check_output(out_dir, overwrite, marker=BUILD_FILE, kind="map folder")
     record = build_record(gsff_map)
-    kp_index, view_entries = _keypoint_indices(obs, len(gsff_map.views))
     with atomic_folder(out_dir, overwrite=overwrite) as tmp:
-        rec = _build_reconstruction(export_map, kp_index, view_entries)
-        (tmp / SPARSE_DIR).mkdir()
-        rec.write(tmp / SPARSE_DIR)
+        write_export(tmp, export_map)
         write_descriptors(tmp / DESCRIPTORS_FILE, gsff_map, FORMAT_VERSION)
-        _write_features(tmp / FEATURES_FILE, export_map, view_entries)
         (tmp / BUILD_FILE).write_text(record, encoding="utf-8")
     logger.info(
         "wrote map %s: %d points, %d views, %.2f MB",
@@ -225,46 +160,6 @@ def _read_views(rec: pycolmap.Reconstruction, record: dict) -> list[View]:
             )
         )
     return views
-
-
-def _read_observations(
-    rec: pycolmap.Reconstruction, features_path: Path, point_ids: np.ndarray
-) -> Observations:
-    """Tracks from the COLMAP images' points2D (xy, point3D id), weights from features.h5 ``scores``."""
-    id_order = np.argsort(point_ids)
-    rows, view_ids, pixels, weights = [], [], [], []
-    with h5py.File(features_path, "r") as f:
-        for view_index, image_id in enumerate(sorted(rec.images)):
-            image = rec.image(image_id)
-            pairs = [(p.xy, p.point3D_id if p.has_point3D() else -1) for p in image.points2D]
-            xy = np.array([p[0] for p in pairs], dtype=np.float64).reshape(-1, 2)
-            ids = np.array([p[1] for p in pairs], dtype=np.int64)
-            key = f"{image.name}/scores"
-            if key not in f or len(f[key]) != len(ids):
-                raise MapFormatError(
-                    f"{features_path}: no scores matching the {len(ids)} keypoints of {image.name}"
-                )
-            found = np.searchsorted(point_ids, ids, sorter=id_order).clip(max=len(point_ids) - 1)
-            if len(ids) and not np.array_equal(point_ids[id_order[found]], ids):
-                raise MapFormatError(
-                    f"{features_path.parent}: {image.name} has keypoints of unknown point3D ids"
-                )
-            rows.append(id_order[found])
-            view_ids.append(np.full(len(ids), view_index))
-            pixels.append(xy)
-            weights.append(np.asarray(f[key], dtype=np.float32))
-    rows, view_ids = (
-        np.concatenate(rows or [[]]).astype(np.int64),
-        np.concatenate(view_ids or [[]]).astype(np.int64),
-    )
-    order = np.lexsort((view_ids, rows))
-    offsets = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(point_ids)))])
-    return Observations(
-        offsets,
-        view_ids[order],
-        np.concatenate(pixels or [np.zeros((0, 2))])[order],
-        np.concatenate(weights or [[]])[order],
-    )
 
 
 def _check_agreement(folder: Path, record: dict, extractor: str, arrays: dict, rec: pycolmap.Reconstruction) -> None:
@@ -351,7 +246,7 @@ def read_map(folder: str | Path, expected_extractor: str | None = None, with_tra
             extractor=extractor,
             max_size=max_size,
             views=_read_views(rec, record),
-            observations=_read_observations(rec, features_path, point_ids) if with_tracks else None,
+            observations=read_tracks(rec, features_path, point_ids) if with_tracks else None,
             encoding=encoding,
             coarse=arrays["coarse"],
             config=record.get("config", {}),

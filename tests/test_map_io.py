@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 import torch
-from gsff_plugin.adapters import map_io
+from gsff_plugin.adapters import hloc_export
 from gsff_plugin.adapters.map_io import read_map, write_map
 
 from gsff_plugin.errors import MapFormatError, OutputExistsError
@@ -247,7 +247,7 @@ def test_failure_mid_write_leaves_nothing_behind(written, tmp_path, monkeypatch,
         h5py.File(path, "w").close()
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(map_io, "_write_features", fail_half_way)
+    monkeypatch.setattr(hloc_export, "_write_features", fail_half_way)
     with pytest.raises(RuntimeError, match="disk full"):
         write_map(gsff_map, out, overwrite=overwrite)
     assert [p.name for p in tmp_path.iterdir()] == (["map"] if overwrite else [])
