@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import h5py
@@ -153,13 +155,13 @@ def small_scene_dir(small_scene, tmp_path_factory):
     return scene_dir
 
 
-def _build(scene_dir: Path, out: Path, codec: str) -> GSFFMap:
+def _build(scene_dir: Path, out: Path, codec: str, track_views: int = 0) -> GSFFMap:
     from gsff_plugin.config import BuildConfig, RunSettings
     from gsff_plugin.pipelines.build import build_map
 
+    settings = {"export.descriptors": codec, "select.seed": 5, "export.track_views": track_views}
     return build_map(scene_dir / "sparse", scene_dir / "images", scene_dir / "gaussians.ply", out,
-                     config=BuildConfig.preset("plug", **{"export.descriptors": codec, "select.seed": 5}),
-                     run=RunSettings(device="cpu"))
+                     config=BuildConfig.preset("plug", **settings), run=RunSettings(device="cpu"))
 
 
 @pytest.mark.slow
@@ -185,6 +187,77 @@ def test_compress_gives_the_build_with_that_codec_and_a_seeded_build_repeats_byt
     np.testing.assert_array_equal(back.descriptors, compressed.descriptors)
     assert (tmp_path / "compressed" / "descriptors.h5").stat().st_size < (
         tmp_path / "float16" / "descriptors.h5").stat().st_size / 4
+
+
+EXPORT_FILES = ("features.h5", "sparse/points3D.bin", "sparse/images.bin", "sparse/cameras.bin")
+
+
+def _same_export(folder: Path, reference: Path) -> None:
+    for name in EXPORT_FILES:
+        assert (folder / name).read_bytes() == (reference / name).read_bytes(), name
+
+
+@pytest.mark.slow
+def test_compress_track_views_gives_the_build_with_that_cap(small_scene_dir, tmp_path):
+    from gsff_plugin.pipelines.compress import compress_folder
+
+    full = _build(small_scene_dir, tmp_path / "full", "float16")
+    assert full.observations.counts.max() > 2
+    _build(small_scene_dir, tmp_path / "two", "float16", track_views=2)
+    compressed = compress_folder(tmp_path / "full", tmp_path / "compressed", "pq16", track_views=2)
+    _same_export(tmp_path / "compressed", tmp_path / "two")
+    record = json.loads((tmp_path / "compressed" / "build.json").read_text())
+    assert record["config"]["export"] == {"descriptors": "pq16", "track_views": 2}
+    assert record["counts"] == json.loads((tmp_path / "two" / "build.json").read_text())["counts"]
+    assert compressed.observations.counts.max() == 2
+
+
+def tracked_map(seed: int = 0, track_views: int = 0) -> GSFFMap:
+    """``make_map``'s points seen in 1 to 4 of 4 turned and moved views, weights with ties; with ``track_views``,
+    as a build with that cap stores it (its tracks cut to their strongest views, the cap in its config)."""
+    rng = np.random.default_rng(seed)
+    gsff_map = make_map(seed)
+    views = []
+    for i in range(4):
+        rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = rotation * np.sign(np.linalg.det(rotation)), rng.normal(size=3) * 10
+        views.append(dataclasses.replace(gsff_map.views[0], name=f"views/v{i}.png", cam_from_world=pose))
+    seen = rng.random((NUM_POINTS, 4)) < 0.6
+    seen[np.arange(NUM_POINTS), rng.integers(0, 4, NUM_POINTS)] = True
+    rows, view_ids = np.nonzero(seen)
+    observations = Observations(np.concatenate([[0], np.cumsum(seen.sum(axis=1))]), view_ids,
+                                rng.random((len(rows), 2)) * (64, 48), rng.integers(1, 5, len(rows)) / 4)
+    config = {**gsff_map.config, "export": {"descriptors": "float16", "track_views": track_views}}
+    if track_views:
+        observations = observations.strongest(track_views)
+    return dataclasses.replace(gsff_map, views=views, observations=observations, config=config)
+
+
+def test_compress_track_views_of_a_map_folder_writes_the_export_of_that_cap(tmp_path):
+    from gsff_plugin.pipelines.compress import compress_folder
+
+    write_map(tracked_map(), tmp_path / "full")
+    write_map(tracked_map(track_views=2), tmp_path / "two")
+    compressed = compress_folder(tmp_path / "full", tmp_path / "pq16", "pq16", track_views=2)
+    _same_export(tmp_path / "pq16", tmp_path / "two")  # the export keeps the points before the codec
+    back, expected = read_map(tmp_path / "pq16"), tracked_map(track_views=2)
+    for key in ("offsets", "view_ids", "pixels_xy", "weights"):
+        np.testing.assert_array_equal(getattr(back.observations, key), getattr(expected.observations, key))
+    assert back.config["export"] == {"descriptors": "pq16", "track_views": 2} == compressed.config["export"]
+    assert json.loads((tmp_path / "pq16" / "build.json").read_text())["counts"]["observations"] == len(
+        expected.observations) < len(tracked_map().observations)
+    # a map capped at 2 views is cut further alike, and refused a cap it cannot give
+    compress_folder(tmp_path / "two", tmp_path / "one", "float16", track_views=1)
+    compress_folder(tmp_path / "full", tmp_path / "one_of_full", "float16", track_views=1)
+    _same_export(tmp_path / "one", tmp_path / "one_of_full")
+    compress_folder(tmp_path / "two", tmp_path / "two_again", "float16", track_views=2)
+    _same_export(tmp_path / "two_again", tmp_path / "two")
+    with pytest.raises(InvalidConfigError, match=r"three is not written: the hloc export of .*two keeps at most 2 "
+                                                 r"views per point .* give --track-views 2 or less \(0: as it is\), "
+                                                 r"or rebuild the map with gsff build --track-views 3"):
+        compress_folder(tmp_path / "two", tmp_path / "three", "float16", track_views=3)
+    assert not (tmp_path / "three").exists()
 
 
 @pytest.mark.slow
