@@ -17,7 +17,14 @@ false-positive rate = foreign images it accepts, among those that got a pose.
     nice -n 10 python -m benchmarks.confidence_gate                  # everything (maps built on the first run)
     nice -n 10 python -m benchmarks.confidence_gate --maps snowmiku  # one map's pairs (runs can go in parallel)
     nice -n 10 python -m benchmarks.confidence_gate --rescore --gate min_inliers=80   # another gate, same runs
+    nice -n 10 python -m benchmarks.confidence_gate --descriptors pq32 pq16   # the same pairs on pq32 and pq16 maps
     python -m benchmarks.confidence_gate --smoke --work DIR          # the smallest setting (no shared data)
+
+``--descriptors CODEC ...`` (``codec.CODECS``; default float16, the maps as built): for each codec in turn, the
+scenes' maps compressed with ``pipelines.compress.compress_folder`` into ``--work`` (``maps/NAME-CODEC``) and the
+two wrong maps derived from the compressed demo map, on the same query keypoints (each image is detected once);
+a codec's records go to ``records-CODEC*.jsonl`` (float16's to ``records*.jsonl``), scored apart, also with
+``--rescore``.
 
 ``--smoke``: the tiny synthetic room (6 training views, 2 queries at 160x120, 9000 Gaussians) in place of the
 demo scene, its two wrong maps, and only the generated foreign images (noise, grey): the code paths, not the
@@ -39,15 +46,17 @@ import torch
 from gsff_plugin.adapters import read_image
 from gsff_plugin.adapters.colmap import read_reconstruction
 from gsff_plugin.adapters.line_log import LineLog
-from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.map_io import BUILD_FILE, read_map
 from gsff_plugin.eval.metrics import compute_errors
 
 from benchmarks.common import SceneSpec, SharedDetections, add_data_argument, prepare, synthetic
 from gsff_plugin import logger
+from gsff_plugin.codec import CODECS, FLOAT16
 from gsff_plugin.config import LocalizerConfig, RunSettings
 from gsff_plugin.features import DEFAULT_EXTRACTOR, get_extractor
 from gsff_plugin.gsff_map import GSFFMap
 from gsff_plugin.pipelines.build import build_map
+from gsff_plugin.pipelines.compress import compress_folder
 from gsff_plugin.pipelines.localize_image import localize_image
 from gsff_plugin.query.gate import doubts
 from gsff_plugin.query.result import LocalizationResult
@@ -67,22 +76,28 @@ RIGHT = (0.25, 2.0)
 """A true query's pose counts as right within 25 cm and 2 deg (0.25 units of a real scene's model)."""
 
 
-def prepare_maps(work: Path, device: str, only: set[str], data: Path,
-                 specs: dict[str, SceneSpec]) -> tuple[dict, dict]:
-    """``(scenes, maps)``: the scene folders of ``specs`` by name and the maps (the scenes', ``wrong-images``,
-    ``tiny-map``; those in ``only``, plus demo's for the wrong maps)."""
+def prepare_maps(work: Path, device: str, only: set[str], data: Path, specs: dict[str, SceneSpec],
+                 codec: str = FLOAT16) -> tuple[dict, dict]:
+    """``(scenes, maps)``: the scene folders of ``specs`` by name and the maps as ``gsff localize`` reads them (the
+    scenes', ``wrong-images``, ``tiny-map``; those in ``only``, plus demo's for the wrong maps). A scene's map is
+    built into ``work/maps/NAME`` and, for a ``codec`` other than float16, compressed into
+    ``work/maps/NAME-CODEC``, each once."""
     scenes = {name: prepare(spec, work, DEFAULT_EXTRACTOR, data)[0] for name, spec in specs.items()}
     maps = {}
     for name, scene in scenes.items():
         if name not in only and not (name == "demo" and only & set(WRONG_MAPS)):
             continue
         folder = work / "maps" / name
-        if (folder / "build.json").is_file():
-            maps[name] = read_map(folder, with_tracks=False)
-        else:
+        if not (folder / BUILD_FILE).is_file():
             logger.info("building the %s map", name)
-            maps[name] = build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, folder,
-                                   run=RunSettings(device=device, overwrite=True))
+            build_map(scene.colmap_dir, scene.images_dir, scene.gaussians, folder,
+                      run=RunSettings(device=device, overwrite=True))
+        if codec != FLOAT16:
+            source, folder = folder, work / "maps" / f"{name}-{codec}"
+            if not (folder / BUILD_FILE).is_file():
+                logger.info("compressing the %s map to %s", name, codec)
+                compress_folder(source, folder, codec, overwrite=True)
+        maps[name] = read_map(folder, with_tracks=False)
     if "demo" not in maps:
         return scenes, maps
     demo, rng = maps["demo"], np.random.default_rng(0)
@@ -125,10 +140,11 @@ def true_queries(scene) -> list[tuple[str, torch.Tensor, pycolmap.Camera]]:
 
 
 def measure(scenes: dict, maps: dict, config: LocalizerConfig, device: str, records_path: Path,
-            data: Path | None) -> list[dict]:
+            data: Path | None, shared: SharedDetections) -> list[dict]:
     """One record per (map, image): the source, whether it is a true query, the localizer's numbers (gate off)
     and, for true queries, the pose errors (m or model units, deg; inf / 180 without a pose). Each record is
-    appended to ``records_path`` (JSON lines) as it is made."""
+    appended to ``records_path`` (JSON lines) as it is made. ``shared``: the query keypoints, shared with the
+    other codecs' runs."""
     queries = {name: true_queries(scene) for name, scene in scenes.items()}
     foreign = foreign_images(data)
     pairs = []
@@ -141,7 +157,6 @@ def measure(scenes: dict, maps: dict, config: LocalizerConfig, device: str, reco
     pairs = [pair for pair in pairs if pair[0] in maps]
     gt = {name: scene.gt_poses() for name, scene in scenes.items()}
     records = []
-    shared = SharedDetections(get_extractor(DEFAULT_EXTRACTOR, device, config.precision))
     with shared, LineLog(records_path) as log:
         for index, (map_name, source, true, (name, image, camera)) in enumerate(pairs):
             result = localize_image(maps[map_name], image, camera, config, name=name, device=device)
@@ -230,10 +245,22 @@ def score(records: list[dict], gate: LocalizerConfig) -> str:
     return "\n".join(lines)
 
 
-def read_records(work: Path) -> list[dict]:
-    """The records of every run in ``work`` (``records*.jsonl``), one per (map, source, name)."""
+def records_name(codec: str, suffix: str) -> str:
+    """The records file of a run on the maps in ``codec`` (``records{-CODEC}{suffix}.jsonl``, no tag for float16);
+    ``suffix``: ``-MAP-...`` of a run of some maps' pairs, or empty."""
+    return f"records{'' if codec == FLOAT16 else '-' + codec}{suffix}.jsonl"
+
+
+def records_codec(path: Path) -> str:
+    """The codec of the maps a records file (``records_name``) was measured on."""
+    tag = path.stem.removeprefix("records").split("-")[1:2]
+    return tag[0] if tag and tag[0] in CODECS else FLOAT16
+
+
+def read_records(work: Path, codec: str = FLOAT16) -> list[dict]:
+    """The records of every run on the maps in ``codec`` in ``work``, one per (map, source, name)."""
     unique = {}
-    for path in sorted(work.glob("records*.jsonl")):
+    for path in sorted(p for p in work.glob("records*.jsonl") if records_codec(p) == codec):
         for line in path.read_text(encoding="utf-8").splitlines():
             record = json.loads(line)
             unique.setdefault((record["map"], record["source"], record["name"]), record)
@@ -254,28 +281,35 @@ def main() -> None:
                         help="score the records of the last run again (also those of an unfinished run)")
     parser.add_argument("--gate", nargs="*", default=[], metavar="FIELD=VALUE",
                         help="gate thresholds to score instead of LocalizerConfig's defaults")
+    parser.add_argument("--descriptors", nargs="+", default=[FLOAT16], choices=CODECS, metavar="CODEC",
+                        help="the maps' descriptor codecs, each run in turn on the same query keypoints: float16 "
+                             "(the maps as built) or the maps compressed to pqN")
     args = parser.parse_args()
     gate = dataclasses.replace(LocalizerConfig(), **{k: type(getattr(LocalizerConfig(), k))(v) for k, v in
                                                      (item.split("=") for item in args.gate)})
     specs = SMOKE_SCENES if args.smoke else SCENES
     maps_asked = [name for name in args.maps if name in specs or name in WRONG_MAPS]
     suffix = "" if set(maps_asked) == {*specs, *WRONG_MAPS} else "-" + "-".join(maps_asked)
-    records_path = args.work / f"records{suffix}.jsonl"
-    if not args.rescore:
+    shared = None if args.rescore else SharedDetections(get_extractor(DEFAULT_EXTRACTOR, args.device, gate.precision))
+    for codec in [] if args.rescore else args.descriptors:
         start = time.perf_counter()
-        scenes, maps = prepare_maps(args.work, args.device, set(maps_asked), args.data, specs)
-        logger.info("maps ready in %.0f s: %s", time.perf_counter() - start,
+        scenes, maps = prepare_maps(args.work, args.device, set(maps_asked), args.data, specs, codec)
+        logger.info("%s maps ready in %.0f s: %s", codec, time.perf_counter() - start,
                     ", ".join(f"{name} {len(m)} points" for name, m in maps.items()))
         if args.prepare_only:
-            return
+            continue
         start = time.perf_counter()
         records = measure(scenes, maps, dataclasses.replace(gate, confidence_gate=False), args.device,
-                          records_path, None if args.smoke else args.data)
+                          args.work / records_name(codec, suffix), None if args.smoke else args.data, shared)
         logger.info("%d localizations in %.0f s", len(records), time.perf_counter() - start)
-    records = read_records(args.work)
-    print(distributions(records))
-    print()
-    print(score(records, gate))
+    if args.prepare_only:
+        return
+    for index, codec in enumerate(args.descriptors):
+        records = read_records(args.work, codec)
+        print(("\n" if index else "") + f"maps in {codec}")
+        print(distributions(records))
+        print()
+        print(score(records, gate))
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ Scripts that need the shared data (``shared_data.DATA``) skip without it, the CU
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import subprocess
@@ -115,7 +116,8 @@ def test_compact_maps(tmp_path):
 
 
 def test_confidence_gate(tmp_path):
-    printed = run("confidence_gate", "--smoke", "--work", tmp_path)
+    both = run("confidence_gate", "--smoke", "--work", tmp_path, "--descriptors", "float16", "pq16", timeout=480)
+    printed, compressed = both.split("\n\nmaps in pq16\n")
     header, rows = table(printed, "| group ")
     assert header[:3] == ["group", "n", "num_matches"]
     groups = {row[0]: row for row in rows}
@@ -129,6 +131,13 @@ def test_confidence_gate(tmp_path):
     for source in ("noise", "grey"):  # the gate turns down every pose of a generated image
         accepted, total = re.search(rf"  - {source}: (\d+) / (\d+) foreign poses accepted", printed).groups()
         assert int(accepted) == 0 and int(total) >= 1
+    # the same pairs on the maps compressed to pq16, in records of their own: the float16 scoring is unchanged
+    assert printed.startswith("maps in float16\n") and "maps in" not in compressed
+    assert compressed != printed.split("\n", 1)[1]  # the decoded descriptors match otherwise
+    assert re.search(r"false-positive rate: \d+ / 7 = .* \(7 foreign pairs in all;", compressed)
+    assert json.loads((tmp_path / "maps" / "demo-pq16" / "build.json").read_text())["descriptor_codec"] == "pq16"
+    assert sorted(p.name for p in tmp_path.glob("records*.jsonl")) == ["records-pq16.jsonl", "records.jsonl"]
+    assert run("confidence_gate", "--smoke", "--work", tmp_path, "--rescore") == printed + "\n"
 
 
 def test_distributed(tmp_path):
