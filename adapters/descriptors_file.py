@@ -5,8 +5,8 @@ before the codecs). Datasets:
 - ``float16``: ``point3D_ids (M,) int64``, ``xyz (M,3) float64``, ``descriptors (M,D) float16``,
   ``scores (M,) float32``, ``parent_ids (M,) int64``, ``rgb (M,3) uint8``.
 - ``pqN``: ``codes (M,N) uint8``, ``codebooks (N,256,D/N) float16`` (``codec.Encoding``), ``origin (3,) float64``,
-  ``xyz_offsets (M,3) float32`` (positions = origin + offsets), and losslessly narrowed and gzip-compressed
-  ``point3D_ids (M,) uint32``, ``parent_ids (M,) int32`` (int64 where the values need it), ``scores (M,)
+  and gzip-compressed: ``xyz_offsets (M,3) float32`` (positions = origin + offsets), losslessly narrowed
+  ``point3D_ids (M,) uint32`` and ``parent_ids (M,) int32`` (int64 where the values need it), ``scores (M,)
   float32``, ``rgb (M,3) uint8``.
 - either layout, when the map has an inverted-file index (``query.coarse.CoarseQuantizer``): ``ivf_centroids (L,D)
   float32`` and gzip-compressed ``ivf_lists (M,) int32``.
@@ -26,8 +26,9 @@ from ..query.coarse import CoarseQuantizer
 
 PER_POINT = ("point3D_ids", "scores", "parent_ids", "rgb")
 """Datasets of one row per point in every layout, beside positions and descriptors."""
-PACKED = {"compression": "gzip", "shuffle": True}
-"""h5py filters of a pqN layout's per-point datasets."""
+PACKED = {"compression": "gzip", "compression_opts": 9, "shuffle": True}
+"""h5py filters (lossless) of a pqN layout's per-point datasets and of ``ivf_lists``, each stored as one chunk
+(``_packed``)."""
 
 
 def _narrow(values: np.ndarray, dtype) -> np.ndarray:
@@ -35,6 +36,11 @@ def _narrow(values: np.ndarray, dtype) -> np.ndarray:
     info = np.iinfo(dtype)
     fits = not len(values) or (values.min() >= info.min and values.max() <= info.max)
     return values.astype(dtype) if fits else values
+
+
+def _packed(f: h5py.File, name: str, data: np.ndarray) -> None:
+    """``data`` as dataset ``name`` of ``f``, one chunk, ``PACKED``."""
+    f.create_dataset(name, data=data, chunks=data.shape if data.size else None, **PACKED)
 
 
 def write_descriptors(path: Path, gsff_map: GSFFMap, format_version: int) -> None:
@@ -53,14 +59,14 @@ def write_descriptors(path: Path, gsff_map: GSFFMap, format_version: int) -> Non
             f.create_dataset("codes", data=encoding.codes)
             f.create_dataset("codebooks", data=encoding.codebooks)
             f.create_dataset("origin", data=encoding.origin)
-            f.create_dataset("xyz_offsets", data=encoding.offsets(gsff_map.xyz))
-            f.create_dataset("point3D_ids", data=_narrow(gsff_map.point_ids, np.uint32), **PACKED)
-            f.create_dataset("parent_ids", data=_narrow(gsff_map.parent_ids, np.int32), **PACKED)
-            f.create_dataset("scores", data=gsff_map.scores, **PACKED)
-            f.create_dataset("rgb", data=gsff_map.rgb, **PACKED)
+            _packed(f, "xyz_offsets", encoding.offsets(gsff_map.xyz))
+            _packed(f, "point3D_ids", _narrow(gsff_map.point_ids, np.uint32))
+            _packed(f, "parent_ids", _narrow(gsff_map.parent_ids, np.int32))
+            _packed(f, "scores", gsff_map.scores)
+            _packed(f, "rgb", gsff_map.rgb)
         if gsff_map.coarse is not None:
             f.create_dataset("ivf_centroids", data=gsff_map.coarse.centroids)
-            f.create_dataset("ivf_lists", data=gsff_map.coarse.lists, **PACKED)
+            _packed(f, "ivf_lists", gsff_map.coarse.lists)
         f.attrs["format_version"] = format_version
         f.attrs["extractor"] = gsff_map.extractor
         f.attrs["max_size"] = gsff_map.max_size
