@@ -85,6 +85,18 @@ def test_a_pq_map_reads_back_as_it_was_compressed(tmp_path, codec):
     assert back.size_mb() * 1e6 == NUM_POINTS * (int(codec[2:]) + 12) + 256 * DIM * 2 + 24 < stored
 
 
+def test_a_pq_maps_per_point_datasets_are_stored_gzip_compressed_in_one_chunk_each(tmp_path):
+    gsff_map = make_map()
+    compressed = compress_map(gsff_map, "pq16", seed=3)
+    write_map(compressed, tmp_path / "map")
+    with h5py.File(tmp_path / "map" / "descriptors.h5") as f:
+        for name in ("xyz_offsets", "point3D_ids", "parent_ids", "scores", "rgb"):
+            assert (f[name].compression, f[name].compression_opts, f[name].shuffle) == ("gzip", 9, True), name
+            assert f[name].chunks == f[name].shape, name
+        assert f["codes"].compression is None and f["codebooks"].compression is None
+        np.testing.assert_array_equal(f["xyz_offsets"][()], compressed.encoding.offsets(gsff_map.xyz))
+
+
 def test_a_float16_map_keeps_todays_layout_and_arrays(tmp_path):
     gsff_map = make_map()
     write_map(gsff_map, tmp_path / "map")
