@@ -58,19 +58,28 @@ def variants(maps: dict[str, Path], codecs: list[str], work: Path) -> dict[tuple
     return found
 
 
+def localize_query(runs: dict, image, camera, gt_pose, name: str) -> dict:
+    """One query against each ``{key: (map, LocalizerConfig)}`` of ``runs``, in order: ``{key: {"t": cm, "r": deg,
+    "ms": per query, "match_ms": matching}}`` (a failed query: infinite errors)."""
+    records = {}
+    for key, (gsff_map, config) in runs.items():
+        result = localize_image(gsff_map, image, camera, config, name=name)
+        errors = compute_errors({name: gt_pose}, {name: result.cam_from_world} if result.success else {})
+        records[key] = {"t": 100 * float(errors.t_err[0]), "r": float(errors.r_err[0]),
+                        "ms": sum(getattr(result, stage) or 0.0 for stage in STAGES), "match_ms": result.match_ms}
+    return records
+
+
 def localize_variants(folders: dict, scene, names: list[str]) -> dict:
-    """``{key: {name: {"t": cm, "r": deg, "ms": per query}}}``, the maps alternating per query."""
-    maps = {key: read_map(folder, with_tracks=False) for key, folder in folders.items()}
-    cameras, gt = dict(scene.query_list()), scene.gt_poses()
+    """``{key: {name: record}}`` (``localize_query``) with the default localizer, the maps alternating per query."""
     config = LocalizerConfig()
+    runs = {key: (read_map(folder, with_tracks=False), config) for key, folder in folders.items()}
+    cameras, gt = dict(scene.query_list()), scene.gt_poses()
     records = {key: {} for key in folders}
     for name in names:
-        image = read_image(scene.images_dir / name)
-        for key, gsff_map in maps.items():
-            result = localize_image(gsff_map, image, cameras[name], config, name=name)
-            errors = compute_errors({name: gt[name]}, {name: result.cam_from_world} if result.success else {})
-            records[key][name] = {"t": 100 * float(errors.t_err[0]), "r": float(errors.r_err[0]),
-                                  "ms": sum(getattr(result, stage) or 0.0 for stage in STAGES)}
+        found = localize_query(runs, read_image(scene.images_dir / name), cameras[name], gt[name], name)
+        for key, record in found.items():
+            records[key][name] = record
     return records
 
 

@@ -23,7 +23,8 @@ SCRIPTS = sorted(p.stem for p in (ROOT / "benchmarks").glob("*.py") if p.stem no
                                                                                         "common"))
 ELSEWHERE = {"device_check": "tests/test_device_check.py"}
 SMOKED = {"accuracy", "aggregation_memory", "compact_maps", "confidence_gate", "distributed", "ground_truth_noise",
-          "hloc_route", "localize", "matching_scale", "paired_queries", "raster", "sampling", "splitting", "throughput"}
+          "hloc_route", "index_poses", "localize", "matching_scale", "paired_queries", "raster", "sampling",
+          "splitting", "throughput"}
 pytestmark = pytest.mark.slow
 NUMBER = r"[-+]?\d[\d,]*\.?\d*(?:e[-+]?\d+)?|inf|nan"
 
@@ -217,6 +218,22 @@ def test_localize():
     extraction = re.search(r"feature extraction +disk on cpu, 640x480: detect 2048 (.*) ms, describe 10k points (.*) "
                            r"ms", printed)
     assert all(0 < v < 120_000 for v in numbers(extraction.group(1)) + numbers(extraction.group(2)))
+
+
+def test_index_poses(tmp_path):
+    printed = run("index_poses", "--smoke", "--work", tmp_path)
+    assert re.search(r"^smoke-ivf: 16,384 points, 64 lists \(stored\); read ", printed, re.MULTILINE)
+    header, rows = table(printed, "| matcher ")
+    assert header == ["matcher", "median cm / deg", "5cm5deg %", "25cm2deg %", "match ms", "NN recall %",
+                      "wins / losses vs exact"]
+    assert [row[0] for row in rows] == ["exact", "ivf 1", "ivf 64"]
+    exact, one, every = rows
+    # All 64 lists probed: the exact matcher's matches, so its poses to the digit.
+    assert every[1:4] == exact[1:4] and every[5] == exact[5] == "100.0" and every[6] == "0 / 0 (p 1.000)"
+    assert 5 < float(one[5]) < 100
+    t_cm, r_deg = numbers(exact[1])
+    assert 0 < t_cm < 50 and 0 < r_deg < 5
+    assert all(0 < float(row[4]) < 60_000 for row in rows)
 
 
 def test_matching_scale():

@@ -1,0 +1,131 @@
+"""Poses through the inverted-file index: a map folder's queries localized with the exact matcher and with the index
+at several nprobe, paired query by query, with the share of brute force's nearest neighbours the index finds.
+
+``--map FOLDER`` is a map that stores an index (``gsff compress MAP --out MAP2 --descriptors float16 --ivf-lists
+N``; one without is indexed at load, ``adapters.inverted_index.map_index``), ``--scene`` the scene folder of its
+queries (``queries_with_intrinsics.txt``, ``queries_gt.txt``, ``images/``; ``--names`` keeps the names listed in a
+file, one a line). Printed first: the map's points and lists, the seconds and the process's resident memory after
+reading it (no tracks), after the exact matcher's copy of its descriptors and after building the index from the
+stored lists. Each query is localized with the default localizer and ``matcher`` exact, then ivf at each
+``--nprobe`` (one keypoint extraction shared by all). Per matcher: median error, recall at 5 cm / 5 deg and
+25 cm / 2 deg, the localizer's median matching ms (``match_ms``: the query's keypoints against the map), the share
+of the query keypoints whose nearest map descriptor (no threshold) is the exact matcher's, and the paired wins /
+losses on the camera-centre error against exact with the two-sided sign test (ties dropped; a failed query has an
+infinite error).
+
+    python -m benchmarks.index_poses --map MAP_IVF --scene SCENE --nprobe 4 8 16
+    python -m benchmarks.index_poses --smoke --work /tmp/index-poses   # the tiny scene's plug map, 64 lists
+
+Errors in cm (0.01 scene units) and degrees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from gsff_plugin.adapters import read_image
+from gsff_plugin.adapters.inverted_index import map_index, match_ivf
+from gsff_plugin.adapters.map_io import read_map
+from gsff_plugin.adapters.real_scenes import read_scene
+
+from benchmarks.common import SharedDetections, markdown_table, rss
+from benchmarks.compact_maps import localize_query, paired, smoke_map
+from gsff_plugin.cli.threads import apply_thread_policy
+from gsff_plugin.config import LocalizerConfig
+from gsff_plugin.features import get_extractor
+from gsff_plugin.pipelines.compress import compress_folder
+from gsff_plugin.query.match import match_descriptors
+
+SMOKE_LISTS = 64
+"""Lists of the smoke map's index; its nprobe 1 and 64 (all lists: the exact matcher's matches)."""
+
+
+def nearest(matches, num: int) -> np.ndarray:
+    """(num,) the map index matched to each query keypoint, -1 where none was."""
+    found = np.full(num, -1, dtype=np.int64)
+    found[matches.query_idx.cpu().numpy()] = matches.map_idx.cpu().numpy()
+    return found
+
+
+def timed_mib(fn) -> tuple[float, float, object]:
+    """Seconds of ``fn()``, this process's resident MiB after it, and its result."""
+    start = time.perf_counter()
+    result = fn()
+    return time.perf_counter() - start, rss() / 2**20, result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--map", type=Path, help="map folder (storing an index: gsff compress --ivf-lists)")
+    parser.add_argument("--scene", type=Path, help="scene folder with the queries and their ground truth")
+    parser.add_argument("--nprobe", type=int, nargs="+", default=[4, 8, 16])
+    parser.add_argument("--names", type=Path, help="file of the query names to use, one a line (default: all)")
+    parser.add_argument("--work", type=Path, help="--smoke: folder for its scene and maps")
+    parser.add_argument("--smoke", action="store_true", help=f"the tiny scene's plug map, {SMOKE_LISTS} lists")
+    parser.add_argument("--threads", type=int, help="torch threads (default: the CLI's policy)")
+    args = parser.parse_args()
+    apply_thread_policy(args.threads)
+    if args.smoke:
+        if args.work is None:
+            parser.error("--smoke needs --work")
+        args.work.mkdir(parents=True, exist_ok=True)
+        args.scene, maps = smoke_map(args.work)
+        args.map, args.nprobe = args.work / "smoke-ivf", [1, SMOKE_LISTS]
+        compress_folder(maps["plug"], args.map, "float16", overwrite=True, ivf_lists=SMOKE_LISTS)
+    elif args.map is None or args.scene is None:
+        parser.error("give --map and --scene (or --smoke)")
+    scene = read_scene(args.scene)
+    cameras, gt = dict(scene.query_list()), scene.gt_poses()
+    names = list(cameras)
+    if args.names:
+        wanted = set(args.names.read_text().split())
+        names = [name for name in names if name in wanted]
+
+    read_s, read_mib, gsff_map = timed_mib(lambda: read_map(args.map, with_tracks=False))
+    copy_s, copy_mib, prepared = timed_mib(lambda: gsff_map.descriptors_on("cpu"))
+    index_s, index_mib, held = timed_mib(lambda: map_index(gsff_map))
+    stored = "stored" if gsff_map.coarse is not None else "trained at load"
+    print(f"{args.map.name}: {len(gsff_map):,} points, {held.index.nlist} lists ({stored}); read {read_s:.2f} s "
+          f"({read_mib:,.0f} MiB resident), exact matcher's copy {copy_s:.2f} s ({copy_mib:,.0f} MiB), index "
+          f"{index_s:.2f} s ({index_mib:,.0f} MiB)")
+
+    base = LocalizerConfig()
+    configs = {"exact": replace(base, matcher="exact")}
+    configs.update({f"ivf {nprobe}": replace(base, matcher="ivf", nprobe=nprobe) for nprobe in args.nprobe})
+    runs = {key: (gsff_map, config) for key, config in configs.items()}
+    records = {key: {} for key in configs}
+    recall = {key: [] for key in configs}
+    shared = SharedDetections(get_extractor(gsff_map.extractor, "cpu", base.precision, base.feature_backend))
+    for name in names:
+        with shared:
+            found = localize_query(runs, read_image(scene.images_dir / name), cameras[name], gt[name], name)
+            query = shared.cache[shared.last_key].descriptors
+        shared.cache.clear()
+        exact = nearest(match_descriptors(query, prepared, threshold=-1.0), len(query))
+        for key, config in configs.items():
+            records[key][name] = found[key]
+            approx = exact if key == "exact" else nearest(match_ivf(query, held, -1.0, config.nprobe), len(query))
+            recall[key].append(float(np.mean(approx == exact)))
+
+    header = ["matcher", "median cm / deg", "5cm5deg %", "25cm2deg %", "match ms", "NN recall %",
+              "wins / losses vs exact"]
+    rows = []
+    reference = np.array([records["exact"][n]["t"] for n in names])
+    for key in configs:
+        t = np.array([records[key][n]["t"] for n in names])
+        r = np.array([records[key][n]["r"] for n in names])
+        rows.append([key, f"{np.median(t):.2f} / {np.median(r):.3f}", f"{100 * np.mean((t < 5) & (r < 5)):.1f}",
+                     f"{100 * np.mean((t < 25) & (r < 2)):.1f}",
+                     f"{np.median([records[key][n]['match_ms'] for n in names]):.1f}",
+                     f"{100 * np.mean(recall[key]):.1f}", "-" if key == "exact" else paired(reference, t)])
+    print(f"{scene.name}: {len(names)} queries; load average {os.getloadavg()[0]:.1f}")
+    print(markdown_table(header, rows))
+
+
+if __name__ == "__main__":
+    main()
