@@ -5,13 +5,13 @@ at several nprobe, paired query by query, with the share of brute force's neares
 N``; one without is indexed at load, ``adapters.inverted_index.map_index``), ``--scene`` the scene folder of its
 queries (``queries_with_intrinsics.txt``, ``queries_gt.txt``, ``images/``; ``--names`` keeps the names listed in a
 file, one a line). Printed first: the map's points and lists, the seconds and the process's resident memory after
-reading it (no tracks), after the exact matcher's copy of its descriptors and after building the index from the
-stored lists. Each query is localized with the default localizer and ``matcher`` exact, then ivf at each
-``--nprobe`` (one keypoint extraction shared by all). Per matcher: median error, recall at 5 cm / 5 deg and
-25 cm / 2 deg, the localizer's median matching ms (``match_ms``: the query's keypoints against the map), the share
-of the query keypoints whose nearest map descriptor (no threshold) is the exact matcher's, and the paired wins /
-losses on the camera-centre error against exact with the two-sided sign test (ties dropped; a failed query has an
-infinite error).
+reading it (no tracks), after preparing its descriptors for the exact matcher (``query.match.prepare_map``) and
+after building the index from the stored lists. Each query is localized with the default localizer and ``matcher``
+exact, then ivf at each ``--nprobe`` (one keypoint extraction shared by all). Per matcher: median error, recall at 5
+cm / 5 deg and 25 cm / 2 deg, the localizer's median matching ms (``match_ms``: the query's keypoints against the
+map), the share of the exact matcher's matches (each keypoint's nearest map descriptor, above ``match_threshold``)
+it finds too, and the paired wins / losses on the camera-centre error against exact with the two-sided sign test
+(ties dropped; a failed query has an infinite error).
 
     python -m benchmarks.index_poses --map MAP_IVF --scene SCENE --nprobe 4 8 16
     python -m benchmarks.index_poses --smoke --work /tmp/index-poses   # the tiny scene's plug map, 64 lists
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from gsff_plugin.adapters import read_image
-from gsff_plugin.adapters.inverted_index import map_index, match_ivf
+from gsff_plugin.adapters.inverted_index import map_index
 from gsff_plugin.adapters.map_io import read_map
 from gsff_plugin.adapters.real_scenes import read_scene
 
@@ -38,18 +38,39 @@ from benchmarks.compact_maps import localize_query, paired, smoke_map
 from gsff_plugin.cli.threads import apply_thread_policy
 from gsff_plugin.config import LocalizerConfig
 from gsff_plugin.features import get_extractor
+from gsff_plugin.pipelines import localize_image as localize_module
 from gsff_plugin.pipelines.compress import compress_folder
-from gsff_plugin.query.match import match_descriptors
 
 SMOKE_LISTS = 64
 """Lists of the smoke map's index; its nprobe 1 and 64 (all lists: the exact matcher's matches)."""
 
 
-def nearest(matches, num: int) -> np.ndarray:
-    """(num,) the map index matched to each query keypoint, -1 where none was."""
-    found = np.full(num, -1, dtype=np.int64)
-    found[matches.query_idx.cpu().numpy()] = matches.map_idx.cpu().numpy()
-    return found
+class RecordedMatches:
+    """While active (``with``), every match set ``localize_image`` gets (``match_map``) is kept in ``found``, in
+    call order."""
+
+    def __enter__(self) -> RecordedMatches:
+        self.found, self.original = [], localize_module.match_map
+
+        def record(*args, **kwargs):
+            self.found.append(self.original(*args, **kwargs))
+            return self.found[-1]
+
+        localize_module.match_map = record
+        return self
+
+    def __exit__(self, *exc) -> None:
+        localize_module.match_map = self.original
+
+
+def found_share(exact, matches) -> float:
+    """The share of the ``exact`` matcher's matches (query keypoint -> map point) that ``matches`` holds too
+    (1.0 when exact has none)."""
+    if len(exact.query_idx) == 0:
+        return 1.0
+    mine = dict(zip(matches.query_idx.tolist(), matches.map_idx.tolist(), strict=True))
+    return float(np.mean([mine.get(q) == m for q, m in zip(exact.query_idx.tolist(), exact.map_idx.tolist(),
+                                                             strict=True)]))
 
 
 def timed_mib(fn) -> tuple[float, float, object]:
@@ -87,11 +108,11 @@ def main() -> None:
         names = [name for name in names if name in wanted]
 
     read_s, read_mib, gsff_map = timed_mib(lambda: read_map(args.map, with_tracks=False))
-    copy_s, copy_mib, prepared = timed_mib(lambda: gsff_map.descriptors_on("cpu"))
+    copy_s, copy_mib, _ = timed_mib(lambda: gsff_map.descriptors_on("cpu"))
     index_s, index_mib, held = timed_mib(lambda: map_index(gsff_map))
     stored = "stored" if gsff_map.coarse is not None else "trained at load"
     print(f"{args.map.name}: {len(gsff_map):,} points, {held.index.nlist} lists ({stored}); read {read_s:.2f} s "
-          f"({read_mib:,.0f} MiB resident), exact matcher's copy {copy_s:.2f} s ({copy_mib:,.0f} MiB), index "
+          f"({read_mib:,.0f} MiB resident), prepared for the exact matcher {copy_s:.2f} s ({copy_mib:,.0f} MiB), index "
           f"{index_s:.2f} s ({index_mib:,.0f} MiB)")
 
     base = LocalizerConfig()
@@ -102,15 +123,13 @@ def main() -> None:
     recall = {key: [] for key in configs}
     shared = SharedDetections(get_extractor(gsff_map.extractor, "cpu", base.precision, base.feature_backend))
     for name in names:
-        with shared:
+        with shared, RecordedMatches() as recorded:
             found = localize_query(runs, read_image(scene.images_dir / name), cameras[name], gt[name], name)
-            query = shared.cache[shared.last_key].descriptors
         shared.cache.clear()
-        exact = nearest(match_descriptors(query, prepared, threshold=-1.0), len(query))
-        for key, config in configs.items():
-            records[key][name] = found[key]
-            approx = exact if key == "exact" else nearest(match_ivf(query, held, -1.0, config.nprobe), len(query))
-            recall[key].append(float(np.mean(approx == exact)))
+        exact = recorded.found[0]
+        for (key, record), matches in zip(found.items(), recorded.found, strict=True):
+            records[key][name] = record
+            recall[key].append(found_share(exact, matches))
 
     header = ["matcher", "median cm / deg", "5cm5deg %", "25cm2deg %", "match ms", "NN recall %",
               "wins / losses vs exact"]
