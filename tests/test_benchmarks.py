@@ -221,8 +221,19 @@ def test_localize():
 
 
 def test_index_poses(tmp_path):
+    from gsff_plugin.adapters.map_io import read_map
+
     printed = run("index_poses", "--smoke", "--work", tmp_path)
-    assert re.search(r"^smoke-ivf: 16,384 points, 64 lists \(stored\); read ", printed, re.MULTILINE)
+    assert re.search(r"^smoke-plug: 16,384 points and 2,000 distractors from features.h5; gsff compress with 64 "
+                     r"lists", printed, re.MULTILINE)
+    assert re.search(r"^smoke-plug-distractors-ivf: 18,384 points, 64 lists \(stored\); read ", printed,
+                     re.MULTILINE)
+    base, combined = read_map(tmp_path / "smoke-plug"), read_map(tmp_path / "smoke-plug-distractors-ivf")
+    assert np.array_equal(combined.xyz[:16384], base.xyz) and np.array_equal(combined.descriptors[:16384],
+                                                                             base.descriptors)
+    extent = (base.xyz.max(axis=0) - base.xyz.min(axis=0)).max()
+    assert (combined.xyz[16384:] - base.xyz.mean(axis=0) > 999 * extent).all()  # every distractor far away
+    assert combined.coarse is not None and len(combined.coarse) == 64
     header, rows = table(printed, "| matcher ")
     assert header == ["matcher", "median cm / deg", "5cm5deg %", "25cm2deg %", "match ms", "NN recall %",
                       "wins / losses vs exact"]
