@@ -370,7 +370,8 @@ def test_a_map_far_smaller_than_asked_says_why_and_one_of_a_handful_of_points_is
 
     from gsff_plugin import logger
     from gsff_plugin.errors import InvalidGaussiansError
-    from gsff_plugin.pipelines.build import MIN_MAP_POINTS, build_map
+    from gsff_plugin.pipelines.before_registration import MIN_MAP_POINTS
+    from gsff_plugin.pipelines.build import build_map
 
     gaussians = load_gaussians(scene_copy / "gaussians.ply")[::20]
     gaussians.log_scales = gaussians.log_scales + math.log(30.0)  # blobs far larger than the room's details
@@ -483,13 +484,15 @@ def test_the_room_for_the_map_is_checked_before_registration_and_the_estimate_ho
 
     import gsff_plugin.adapters.outputs as outputs
 
+    import gsff_plugin.pipelines.before_registration as before_registration
     import gsff_plugin.pipelines.build as build
     from gsff_plugin.errors import OutputPathError
 
     config = BuildConfig.preset("plug", select={"anchors": 2048}, register={"extractor": "aliked-t16", "max_size": 96})
     estimates = []
-    estimate = build.map_folder_bytes
-    monkeypatch.setattr(build, "map_folder_bytes", lambda *args: estimates.append(estimate(*args)) or estimates[-1])
+    estimate = before_registration.map_folder_bytes
+    monkeypatch.setattr(before_registration, "map_folder_bytes",
+                        lambda *args: estimates.append(estimate(*args)) or estimates[-1])
     gsff_map = build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply",
                                tmp_path / "map", config=config, run=CPU)
     written = sum(path.stat().st_size for path in (tmp_path / "map").rglob("*") if path.is_file())
@@ -511,12 +514,14 @@ def test_the_room_for_the_map_is_checked_before_registration_and_the_estimate_ho
 def test_track_views_keeps_each_points_strongest_views_in_the_hloc_export_only(scene_copy, tmp_path, monkeypatch):
     from gsff_plugin.adapters.map_io import read_map
 
+    import gsff_plugin.pipelines.before_registration as before_registration
     import gsff_plugin.pipelines.build as build
 
     config = BuildConfig.preset("plug", select={"anchors": 2048}, register={"extractor": "aliked-t16", "max_size": 96})
     estimates = []
-    estimate = build.map_folder_bytes
-    monkeypatch.setattr(build, "map_folder_bytes", lambda *args: estimates.append(estimate(*args)) or estimates[-1])
+    estimate = before_registration.map_folder_bytes
+    monkeypatch.setattr(before_registration, "map_folder_bytes",
+                        lambda *args: estimates.append(estimate(*args)) or estimates[-1])
     for name, views in (("full", 0), ("two", 2)):
         build.build_map(scene_copy / "sparse", scene_copy / "images", scene_copy / "gaussians.ply", tmp_path / name,
                         config=config.with_(**{"export.track_views": views}), run=CPU)

@@ -30,16 +30,16 @@ from ..adapters import AlignmentReport, check_alignment, load_gaussians, load_im
 from ..adapters.alignment import MAX_OVERSIZED_SHARE, MAX_SCENE_SCALE, misalignment_cause, oversized_share
 from ..adapters.atomic import scratch_folder
 from ..adapters.images import check_images
-from ..adapters.map_io import BUILD_FILE, map_folder_bytes, write_map
-from ..adapters.outputs import check_output, check_room
+from ..adapters.map_io import BUILD_FILE, write_map
+from ..adapters.outputs import check_output
 from ..adapters.quantizer import compress_map
 from ..baselines import SELECTORS
 from ..build.refine_points import RefinePointsSettings, images_mismatch, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
 from ..build.window_cache import make_caches, registration_hook
-from ..codec import CENTROIDS, FLOAT16
-from ..config import PRESETS, BuildConfig, LocalizerConfig, RunSettings
+from ..codec import FLOAT16
+from ..config import PRESETS, BuildConfig, RunSettings
 from ..devices import resolve_device
 from ..errors import FrameMismatchError, ImageMismatchError, InvalidConfigError, InvalidGaussiansError
 from ..executors import Executor
@@ -48,6 +48,7 @@ from ..features.base import MIN_IMAGE_SIZE
 from ..gaussians import Gaussians
 from ..gsff_map import GSFFMap, Observations
 from ..views import View
+from .before_registration import check_before_registration
 from .mapreduce import Aggregator, WindowFiller, register_descriptors_on
 from .ray_backend import make_executor
 
@@ -56,11 +57,6 @@ confs: dict[str, dict] = {name: preset.to_dict() for name, preset in PRESETS.ite
 name: what ``main`` takes, as hloc's ``confs``; copy one and change a knob for another build."""
 WINDOWS_PREFIX = "gsff-windows-"
 """Name prefix of the point refinement's temporary folders in ``TMPDIR``."""
-MIN_MAP_POINTS = LocalizerConfig().min_inliers
-"""A map far smaller than asked (``small_map_note``) and with fewer points than this is refused, not written."""
-SMALL_MAP_SHARE = 0.05
-"""A map with fewer points than this share of min(anchors, input Gaussians) gets a warning saying why (the demo
-scene's counts are in docs/RESULTS.md)."""
 
 
 def map_from_selection(
@@ -209,10 +205,11 @@ def build_map(
     ``workers`` (a local Ray with that many workers) or ``ray_address`` (a running Ray cluster) run the per-view
     stages as Ray tasks (``ray_backend.make_executor``; docs/DISTRIBUTED.md), as does a ready ``executor``; the
     map is the single-process one (descriptors within float32 rounding).
-    Every input and the output are checked before any heavy work (``check_inputs``); the map folder's room and the
-    point refinement's window plan after the selection, before registration; the training images against the
-    model after the point refinement (``build.refine_points.images_mismatch``: ImageMismatchError, nothing
-    written, unless ``config.allow_mismatched_images``).
+    Every input and the output are checked before any heavy work (``check_inputs``); the map's size, the map
+    folder's room (``before_registration``) and the point refinement's window plan after the selection, before
+    registration; the training images against the model after the point refinement
+    (``build.refine_points.images_mismatch``: ImageMismatchError, nothing written, unless
+    ``config.allow_mismatched_images``).
     """
     start = time.perf_counter()
     config = config or BuildConfig()
@@ -241,20 +238,7 @@ def build_map(
     ran = config.with_(**{"refine_points.enabled": refine is not None, "register.precision": extractor.precision,
                           "register.feature_backend": extractor.backend})
     recorded = {**ran.to_dict(), "selector": selector, "device": device}
-    note = small_map_note(selection.counts, config) if selector is None else None
-    if note and len(selection.gaussians) < MIN_MAP_POINTS:  # known before registration, the heavy part
-        raise InvalidGaussiansError(
-            f"{out_dir} is not written: {note}. Fewer than {MIN_MAP_POINTS} points give no pose the localizer's "
-            "confidence gate passes (LocalizerConfig.min_inliers)"
-        )
-    codec = config.export.descriptors
-    if codec != FLOAT16 and len(selection.gaussians) < CENTROIDS:
-        raise InvalidConfigError(f"{out_dir} is not written: --descriptors {codec} trains {CENTROIDS} centroids, the "
-                                 f"map has {len(selection.gaussians)} points; use --descriptors {FLOAT16}")
-    track_views = config.export.track_views
-    entries = torch.diff(selection.weight_sets.offsets.cpu())
-    exported = int((entries.clamp(max=track_views) if track_views else entries).sum())
-    check_room(out_dir, map_folder_bytes(len(selection.gaussians), exported, extractor.dim, len(views)), "map folder")
+    note = check_before_registration(selection, config, out_dir, extractor.dim, len(views), selector)
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded,
         config.register.max_size, sample_at=config.register.sample_at, executor=executor,
@@ -285,11 +269,12 @@ def build_map(
     if mismatch:
         logger.warning("the training images do not look like the photos of the COLMAP model: %s", mismatch)
         gsff_map.stats["image_mismatch"] = mismatch
-    if track_views:
-        gsff_map = dataclasses.replace(gsff_map, observations=gsff_map.observations.strongest(track_views))
+    if config.export.track_views:
+        strongest = gsff_map.observations.strongest(config.export.track_views)
+        gsff_map = dataclasses.replace(gsff_map, observations=strongest)
     export_map = gsff_map
-    if codec != FLOAT16:
-        gsff_map = compress_map(gsff_map, codec, seed=config.select.seed)
+    if config.export.descriptors != FLOAT16:
+        gsff_map = compress_map(gsff_map, config.export.descriptors, seed=config.select.seed)
     write_map(gsff_map, out_dir, overwrite=run.overwrite, export_map=export_map)
     logger.info(
         "wrote %s: %d points, %.2f MB; mapping %.1f s (%s)", out_dir, len(gsff_map), gsff_map.size_mb(),
@@ -362,21 +347,6 @@ def check_inputs(
             "--transforms dataparser_transforms.json), or pass --allow-misaligned to build anyway"
         )
     return views, gaussians, alignment
-
-
-def small_map_note(counts: dict[str, int], config: BuildConfig) -> str | None:
-    """Why a map is far smaller than asked (``SMALL_MAP_SHARE``), from the selection's counts; else None."""
-    expected = min(config.select.anchors, counts["input"])
-    if counts["selected"] >= SMALL_MAP_SHARE * expected:
-        return None
-    children = f", {counts['valid']} of their {counts['children']} split children" if counts["children"] else ""
-    return (
-        f"the map has only {counts['selected']} points for {config.select.anchors} anchors: "
-        f"{counts['after_prefilter']} of the {counts['input']} Gaussians reach a composition weight >= tau = "
-        f"{config.aggregate.tau} in some view{children}, {counts['valid']} with a non-empty weight set; Gaussians "
-        "far larger than the scene or a few occluding the views leave little to sample (check the 3DGS's scales, "
-        "or lower tau)"
-    )
 
 
 def input_hashes(colmap_dir: str | Path, gaussians_path: str | Path) -> dict[str, str]:
