@@ -69,8 +69,9 @@ class BuildConfig:
         "help": "build even when many Gaussians are far larger than the whole scene (by default that stops the "
                 "build before the rasterizer's passes)"})
     allow_mismatched_images: bool = field(default=False, metadata={
-        "help": "write the map even when the point refinement finds that the training images do not show the "
-                "COLMAP model's scene (by default that stops the build before the map is written)"})
+        "help": "write the map even when the point refinement (without it, registration's features) finds that the "
+                "training images do not show the COLMAP model's scene (by default that stops the build before the map "
+                "is written)"})
 
     def __post_init__(self) -> None:
         check_choice(self, "method", METHODS)

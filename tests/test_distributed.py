@@ -13,6 +13,7 @@ import torch
 
 from gsff_plugin.build.aggregate import WeightSets, aggregate_hits, merge_weight_sets
 from gsff_plugin.build.register import descriptor_sums, finish_descriptors, merge_descriptor_sums, register_descriptors
+from gsff_plugin.build.view_agreement import sample_pairs
 from gsff_plugin.executors import LocalExecutor, tree_reduce, view_chunks
 from gsff_plugin.raster import ViewHits
 from gsff_plugin.views import View
@@ -63,10 +64,14 @@ def test_registration_sums_of_chunks_add_up_to_the_descriptors():
     def load(view):
         return images[view.name]
 
-    whole = register_descriptors(sets, describe, load, views)
-    parts = [descriptor_sums(sets, describe, load, views, view_ids=chunk) for chunk in ([0, 1], [2], [3, 4, 5], [6])]
-    merged = finish_descriptors(tree_reduce(merge_descriptor_sums, parts, fan_in=2), len(sets))
+    pairs = sample_pairs(sets, seed=0, points=20)
+    whole = register_descriptors(sets, describe, load, views, pairs=pairs)
+    parts = [descriptor_sums(sets, describe, load, views, view_ids=chunk, pair_entries=pairs.entries)
+             for chunk in ([0, 1], [2], [3, 4, 5], [6])]
+    total = tree_reduce(merge_descriptor_sums, parts, fan_in=2)
+    merged = finish_descriptors(total, len(sets))
     torch.testing.assert_close(merged, whole, rtol=0, atol=1e-6)
+    assert pairs.points == 20 and torch.equal(total.pairs, pairs.features)  # each entry's feature from one chunk
     # The oracle: softmax over each W_n of the features at the argmax pixels, summed in float64 and normalised.
     expected = torch.zeros(len(sets), 8, dtype=torch.float64)
     for n in range(len(sets)):
@@ -130,6 +135,18 @@ def test_chunked_build_in_this_process_equals_the_single_process_build(tiny_scen
     executor = LocalExecutor()
     executor.slots = 2  # 4 chunks of 1 or 2 views
     assert_same_map(build(tiny_scene_dir, tmp_path / "map", executor=executor), tiny_reference)
+
+
+@pytest.mark.slow
+def test_chunked_build_without_the_point_refinement_has_the_view_agreement_of_one_process(tiny_scene_dir, tmp_path):
+    executor = LocalExecutor()
+    executor.slots = 2
+    plain = {"refine_points.enabled": False}
+    single = build(tiny_scene_dir, tmp_path / "single", **plain).stats["view_agreement"]
+    chunked = build(tiny_scene_dir, tmp_path / "chunked", executor=executor, **plain).stats["view_agreement"]
+    assert single["judged"] and chunked["points"] == single["points"] > 1000
+    for key in ("same_point", "other_point", "agreement"):
+        assert chunked[key] == pytest.approx(single[key], abs=1e-6), key
 
 
 def scaled_on_actors(executor):

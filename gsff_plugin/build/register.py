@@ -27,6 +27,7 @@ from ..progress import progress
 from ..settings import check_choice, check_integers
 from ..views import View, project_to_view
 from .aggregate import WeightSets
+from .view_agreement import PairFeatures
 
 DescribeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 """(image (3,H,W) float32 in [0,1], points (P,2) float32 COLMAP pixel coordinates) -> (P, D) descriptors."""
@@ -94,10 +95,13 @@ class DescriptorSums:
     ``rows (R,) int64``, sorted: the Gaussians the chunk's views describe; ``sums (R, D) float32``: over those
     views, softmax coefficient (over the whole W_n) times L2-normalised feature. Chunks of disjoint views add
     (``merge_descriptor_sums``); the descriptors are the normalised totals (``finish_descriptors``).
+    ``pairs (2K, D) float32`` (where asked, ``descriptor_sums``' ``pair_entries``): the L2-normalised features of
+    those entries whose view is in the chunk, zero rows for the others.
     """
 
     rows: torch.Tensor
     sums: torch.Tensor
+    pairs: torch.Tensor | None = None
 
 
 def merge_descriptor_sums(parts: Sequence[DescriptorSums]) -> DescriptorSums:
@@ -109,7 +113,8 @@ def merge_descriptor_sums(parts: Sequence[DescriptorSums]) -> DescriptorSums:
     sums = torch.zeros(len(rows), parts[0].sums.shape[1], dtype=parts[0].sums.dtype, device=rows.device)
     for part in parts:
         sums.index_add_(0, torch.searchsorted(rows, part.rows.to(rows.device)), part.sums.to(rows.device))
-    return DescriptorSums(rows=rows, sums=sums)
+    pairs = None if parts[0].pairs is None else sum(part.pairs.to(rows.device) for part in parts)
+    return DescriptorSums(rows=rows, sums=sums, pairs=pairs)
 
 
 def finish_descriptors(total: DescriptorSums, num_gaussians: int, normalized: bool = True) -> torch.Tensor:
@@ -130,6 +135,7 @@ def register_descriptors(
     dense_fn: DenseFn | None = None,
     on_dense: DenseHook | None = None,
     normalized: bool = True,
+    pairs: PairFeatures | None = None,
 ) -> torch.Tensor:
     """(M, D) float32 L2-normalised descriptors of the M Gaussians of ``weight_sets``.
 
@@ -138,10 +144,14 @@ def register_descriptors(
     Gaussians' world centres. With ``dense_fn`` each view's dense map is computed once, sampled
     (``features.sample_dense``, the same numbers as DISK's ``describe``) and handed to ``on_dense`` (the point
     refinement's window cache). ``normalized`` False returns the weighted sums before the final L2
-    normalisation. The result is on the weight sets' device.
+    normalisation. ``pairs`` (``view_agreement.sample_pairs``): its ``features`` are set to the L2-normalised
+    features of its entries. The result is on the weight sets' device.
     """
     total = descriptor_sums(weight_sets, describe_fn, load_image_fn, views, sample_at=sample_at, means=means,
-                            dense_fn=dense_fn, on_dense=on_dense)
+                            dense_fn=dense_fn, on_dense=on_dense,
+                            pair_entries=None if pairs is None else pairs.entries)
+    if pairs is not None:
+        pairs.features = total.pairs
     return finish_descriptors(total, len(weight_sets), normalized=normalized)
 
 
@@ -155,11 +165,13 @@ def descriptor_sums(
     means: torch.Tensor | None = None,
     dense_fn: DenseFn | None = None,
     on_dense: DenseHook | None = None,
+    pair_entries: torch.Tensor | None = None,
 ) -> DescriptorSums:
     """The registration sums of the views ``view_ids`` (default all): ``register_descriptors``' map step.
 
     Arguments as ``register_descriptors``; the softmax coefficients come from the whole weight sets, so the
-    sums of disjoint chunks add up to those of all views. The result is on the weight sets' device.
+    sums of disjoint chunks add up to those of all views. ``pair_entries (2K,) int64``: weight-set entries whose
+    features to keep (``DescriptorSums.pairs``). The result is on the weight sets' device.
     """
     if sample_at not in SAMPLE_AT:
         raise ValueError(f"register_descriptors: sample_at must be one of {SAMPLE_AT}, got {sample_at!r}")
@@ -182,8 +194,12 @@ def descriptor_sums(
     by_view = chunk[torch.argsort(entry_views[chunk], stable=True)]
     ends = torch.cumsum(torch.bincount(entry_views[chunk], minlength=len(views)), 0).tolist()
     used = [v for v in range(len(views)) if ends[v] > (ends[v - 1] if v else 0)]
+    slots = None
+    if pair_entries is not None:
+        slots = torch.full((weight_sets.num_entries,), -1, dtype=torch.int64, device=device)
+        slots[pair_entries.to(device)] = torch.arange(len(pair_entries), device=device)
 
-    sums = torch.zeros(0, 0, device=device)
+    sums = pairs = torch.zeros(0, 0, device=device)
     for v in progress(used, desc="feature registration", total=len(used), unit="view"):
         view = views[v]
         entries = by_view[(ends[v - 1] if v else 0) : ends[v]]
@@ -208,5 +224,9 @@ def descriptor_sums(
         features = F.normalize(sampled.to(device, torch.float32), dim=1)
         if not sums.numel():
             sums = torch.zeros(len(chunk_rows), features.shape[1], device=device)
+            pairs = torch.zeros(0 if slots is None else len(pair_entries), features.shape[1], device=device)
         sums.index_add_(0, torch.searchsorted(chunk_rows, rows[entries]), coefficients[entries, None] * features)
-    return DescriptorSums(rows=chunk_rows, sums=sums)
+        if slots is not None:
+            slot = slots[entries]
+            pairs[slot[slot >= 0]] = features[slot >= 0]
+    return DescriptorSums(rows=chunk_rows, sums=sums, pairs=None if slots is None else pairs)

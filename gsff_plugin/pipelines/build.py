@@ -34,9 +34,11 @@ from ..adapters.map_io import BUILD_FILE, write_map
 from ..adapters.outputs import check_output
 from ..adapters.quantizer import compress_map
 from ..baselines import SELECTORS
+from ..build import view_agreement
 from ..build.refine_points import RefinePointsSettings, images_mismatch, refine_points
 from ..build.register import LoadImageFn, register_descriptors
 from ..build.select import Selection, select_map_gaussians
+from ..build.view_agreement import agreement, sample_pairs
 from ..build.window_cache import make_caches, registration_hook
 from ..codec import FLOAT16
 from ..config import PRESETS, BuildConfig, RunSettings
@@ -70,6 +72,7 @@ def map_from_selection(
     executor: Executor | None = None,
     worker_device: str = "auto",
     refine: RefinePointsSettings | None = None,
+    seed: int = 0,
 ) -> GSFFMap:
     """Register the descriptors of ``selection`` and return its map (tracks = the weight sets' argmax pixels).
 
@@ -79,6 +82,8 @@ def map_from_selection(
     ``stats['timings']`` gets the selection's stage seconds plus ``registration``.
     ``executor``: run the registration on it (``mapreduce``: its workers make the extractor by name on
     ``worker_device`` and read the images from the views' paths), else in this process.
+    Without ``refine``, registration keeps the features of a sample of points (drawn with ``seed``) in two views
+    each, and ``stats['view_agreement']`` gets their agreement (``build.view_agreement``).
     ``refine``: run the point refinement (``build.refine_points``) with these settings after registration, from the
     dense maps registration computes (with ``executor``: in its tasks, and the further passes too); its seconds
     go to ``timings['point_refinement']`` (the choice of the valid pairs and the window gathering during
@@ -102,11 +107,12 @@ def map_from_selection(
             memory_mb=refine.memory_mb, spill_mb=refine.spill_mb, spill_dir=spill_dir, max_passes=refine.max_passes)
         making = time.perf_counter() - clock
         clock = time.perf_counter()
+        pairs = sample_pairs(sets, seed) if refine is None else None
         if executor is None:
             descriptors = register_descriptors(
                 sets, extractor.describe, load_image, views, sample_at=sample_at, means=means,
                 dense_fn=extractor.dense_descriptors if caches else None,
-                on_dense=registration_hook(caches) if caches else None, normalized=not caches,
+                on_dense=registration_hook(caches) if caches else None, normalized=not caches, pairs=pairs,
             )
 
             def fill(cache, desc: str) -> None:  # a further window cache's pass over its views, in this process
@@ -116,11 +122,12 @@ def map_from_selection(
             descriptors = register_descriptors_on(
                 executor, sets, views, extractor.name, sample_at, means, device=worker_device,
                 precision=extractor.precision, backend=extractor.backend, cache=caches[0] if caches else None,
+                pairs=pairs,
             )
             fill = WindowFiller(executor, extractor.name, worker_device, extractor.precision, extractor.backend)
         registration_seconds = time.perf_counter() - clock
         timings = {**selection.timings, "registration": registration_seconds}
-        stats = {}
+        stats = {} if pairs is None else {"view_agreement": agreement(pairs)}
         observations = Observations.from_flat_pixels(
             sets.offsets.cpu(), sets.view_ids.cpu(), sets.pixels.cpu(), sets.weights.cpu(), [v.width for v in views]
         )
@@ -207,9 +214,11 @@ def build_map(
     map is the single-process one (descriptors within float32 rounding).
     Every input and the output are checked before any heavy work (``check_inputs``); the map's size, the map
     folder's room (``before_registration``) and the point refinement's window plan after the selection, before
-    registration; the training images against the model after the point refinement
-    (``build.refine_points.images_mismatch``: ImageMismatchError, nothing written, unless
-    ``config.allow_mismatched_images``).
+    registration; the training images against the model before the map is written, by the point refinement's
+    statistics where it ran (``build.refine_points.images_mismatch``), else by registration's
+    (``build.view_agreement.images_mismatch``): ImageMismatchError, nothing written, unless
+    ``config.allow_mismatched_images`` (then ``stats['image_mismatch']``: the ``signal`` that judged and its
+    ``numbers``).
     """
     start = time.perf_counter()
     config = config or BuildConfig()
@@ -242,7 +251,7 @@ def build_map(
     gsff_map = map_from_selection(
         selection, views, extractor, lambda view: load_image(view).to(device), recorded,
         config.register.max_size, sample_at=config.register.sample_at, executor=executor,
-        worker_device=worker_device, refine=refine,
+        worker_device=worker_device, refine=refine, seed=config.select.seed,
     )
     timings = {"inputs": input_seconds, **gsff_map.stats["timings"]}
     mapping_seconds = time.perf_counter() - start
@@ -259,7 +268,9 @@ def build_map(
     if note:
         logger.warning("%s", note)
         gsff_map.stats["small_map"] = note
-    mismatch = images_mismatch(gsff_map.stats.get("point_refinement"))
+    signal = "point_refinement" if "point_refinement" in gsff_map.stats else "view_agreement"
+    judge = images_mismatch if signal == "point_refinement" else view_agreement.images_mismatch
+    mismatch = judge(gsff_map.stats.get(signal))
     if mismatch and not config.allow_mismatched_images:
         raise ImageMismatchError(
             f"{out_dir} is not written: the images of {images_dir} do not look like the photos of the COLMAP model "
@@ -268,7 +279,7 @@ def build_map(
         )
     if mismatch:
         logger.warning("the training images do not look like the photos of the COLMAP model: %s", mismatch)
-        gsff_map.stats["image_mismatch"] = mismatch
+        gsff_map.stats["image_mismatch"] = {"signal": signal, "numbers": mismatch}
     if config.export.track_views:
         strongest = gsff_map.observations.strongest(config.export.track_views)
         gsff_map = dataclasses.replace(gsff_map, observations=strongest)

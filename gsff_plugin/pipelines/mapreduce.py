@@ -26,6 +26,7 @@ from .. import logger
 from ..adapters import load_image
 from ..build.aggregate import WeightSets, aggregate_weights, merge_weight_sets
 from ..build.register import DescriptorSums, descriptor_sums, finish_descriptors, merge_descriptor_sums
+from ..build.view_agreement import PairFeatures
 from ..build.window_cache import Pairs, WindowCache, WindowPart
 from ..devices import resolve_device
 from ..executors import FAN_IN, Executor, view_chunks
@@ -68,7 +69,8 @@ class Aggregator:
 @dataclass(frozen=True)
 class RegistrationJob:
     """Register the descriptors of ``weight_sets`` (on the CPU) with the extractor named ``extractor``; with
-    ``pairs`` also gather the windows of radius ``radius`` of those (point, view) pairs (``WindowCache``)."""
+    ``pairs`` also gather the windows of radius ``radius`` of those (point, view) pairs (``WindowCache``); with
+    ``pair_entries`` keep those entries' features (``register.descriptor_sums``)."""
 
     weight_sets: WeightSets
     views: Sequence[View]
@@ -80,6 +82,7 @@ class RegistrationJob:
     backend: str = "torch"
     pairs: Pairs | None = None
     radius: int = 0
+    pair_entries: torch.Tensor | None = None
 
 
 def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorSums | tuple[DescriptorSums, WindowPart]:
@@ -95,23 +98,27 @@ def register_chunk(job: RegistrationJob, view_ids: Sequence[int]) -> DescriptorS
         view_ids=view_ids, sample_at=job.sample_at, means=None if job.means is None else job.means.to(device),
         dense_fn=None if cache is None else extractor.dense_descriptors,
         on_dense=None if cache is None else lambda v, dense: parts.append(cache.gather(v, dense)),
+        pair_entries=None if job.pair_entries is None else job.pair_entries.to(device),
     )
-    sums = DescriptorSums(rows=sums.rows.cpu(), sums=sums.sums.cpu())
+    sums = DescriptorSums(rows=sums.rows.cpu(), sums=sums.sums.cpu(),
+                          pairs=None if sums.pairs is None else sums.pairs.cpu())
     return sums if cache is None else (sums, cache.join(parts))
 
 
 def register_descriptors_on(executor: Executor, weight_sets: WeightSets, views: Sequence[View], extractor: str,
                             sample_at: str, means: torch.Tensor | None, device: str = "auto",
                             precision: str = "float32", backend: str = "torch",
-                            cache: WindowCache | None = None) -> torch.Tensor:
+                            cache: WindowCache | None = None, pairs: PairFeatures | None = None) -> torch.Tensor:
     """``registration.register_descriptors`` run on ``executor``: (M, D) descriptors on the weight sets' device;
     ``precision``: the extractor's arithmetic (``features.PRECISIONS``), ``backend`` what runs its network
     (``features.BACKENDS``). With ``cache`` (the first window cache of
     the point refinement; needs ``means``) the tasks' windows are written into it as they come and the result is
-    the un-normalised sums; their partials are merged on the driver, ``FAN_IN`` at a time."""
+    the un-normalised sums; their partials are merged on the driver, ``FAN_IN`` at a time. ``pairs``: its
+    ``features`` are set, as ``register_descriptors`` does."""
     job = RegistrationJob(weight_sets.to("cpu"), list(views), extractor, sample_at,
                           None if means is None else means.cpu(), device, precision, backend,
-                          None if cache is None else cache.pairs.to("cpu"), 0 if cache is None else cache.radius)
+                          None if cache is None else cache.pairs.to("cpu"), 0 if cache is None else cache.radius,
+                          None if pairs is None else pairs.entries.cpu())
     chunks = view_chunks(len(views), executor.slots)
     if cache is None:
         total = executor.map_reduce(register_chunk, merge_descriptor_sums, chunks, job)
@@ -123,6 +130,8 @@ def register_descriptors_on(executor: Executor, weight_sets: WeightSets, views: 
             if len(pending) == FAN_IN:
                 pending = [merge_descriptor_sums(pending)]
         total = merge_descriptor_sums(pending)
+    if pairs is not None:
+        pairs.features = total.pairs.to(weight_sets.device)
     return finish_descriptors(total, len(weight_sets), normalized=cache is None).to(weight_sets.device)
 
 
