@@ -9,6 +9,7 @@ map) at a cosine of at least 0.99999 to torch's.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -183,3 +184,35 @@ def test_a_missing_runtime_falls_back_to_torch_with_one_line(monkeypatch, caplog
     assert not extractors[0].onnx
     lines = [record.getMessage() for record in caplog.records]
     assert len(lines) == 1 and "the feature network runs in torch; pip install onnxruntime onnx" in lines[0]
+
+
+TELEMETRY_PROBE = """
+import os, sys, torch
+if sys.argv[1] == "package":
+    from gsff_plugin.features.disk import DiskExtractor
+    extractor = DiskExtractor(torch.device("cpu"), "float32")
+    extractor.use_backend("onnxruntime")
+    extractor.detect(torch.rand(3, 64, 64), 16)
+    print(os.environ.get("ORT_DISABLE_TELEMETRY"))
+else:
+    import onnxruntime
+    onnxruntime.InferenceSession(sys.argv[2], providers=["CPUExecutionProvider"])
+"""
+
+
+def test_the_runtimes_telemetry_is_off_and_leaves_nothing_in_tmpdir(pair, cache, tmp_path):
+    # oracle: ONNX Runtime imported bare, without the variable, keeps its session file in TMPDIR
+    import subprocess
+
+    pair[1].detect(torch.rand(3, 64, 64), 16)  # the keypoint graph exported into the cache
+    (exported,) = cache.glob("onnx/disk-sparse-*.onnx")
+    env = {key: value for key, value in os.environ.items() if key != onnx.TELEMETRY_ENV}
+    (bare := tmp_path / "bare").mkdir()
+    (mine := tmp_path / "package").mkdir()
+    subprocess.run([sys.executable, "-c", TELEMETRY_PROBE, "bare", str(exported)], env={**env, "TMPDIR": str(bare)},
+                   check=True)
+    if not list(bare.iterdir()):
+        pytest.skip("this ONNX Runtime keeps no file in TMPDIR with its telemetry on")
+    printed = subprocess.run([sys.executable, "-c", TELEMETRY_PROBE, "package"], check=True, capture_output=True,
+                             text=True, env={**env, "TMPDIR": str(mine), onnx.CACHE_ENV: str(cache)}).stdout
+    assert printed.split() == ["1"] and list(mine.iterdir()) == []

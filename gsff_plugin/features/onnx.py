@@ -39,6 +39,9 @@ CACHE_ENV = "GSFF_CACHE_DIR"
 """Environment variable naming the cache folder (the exports go to its ``onnx`` subfolder)."""
 SPIN = False
 """Whether ONNX Runtime's worker threads busy-wait for work between runs."""
+TELEMETRY_ENV = "ORT_DISABLE_TELEMETRY"
+"""Set to "1" before ONNX Runtime's first import unless the user set it: its telemetry stays off (with it on, a
+session file ``.ses`` is left in TMPDIR)."""
 
 _MISSING: list[str] = []
 """The import error of ONNX Runtime or onnx, once looked for ("" when both import)."""
@@ -49,6 +52,7 @@ def onnxruntime_missing() -> bool:
     """True when ``onnxruntime`` or ``onnx`` (the exporter's) does not import; the first time, a warning says the
     network runs in torch instead and how to install them."""
     if not _MISSING:
+        os.environ.setdefault(TELEMETRY_ENV, "1")
         try:
             import onnx  # noqa: F401
             import onnxruntime  # noqa: F401
