@@ -129,9 +129,10 @@ def test_confidence_gate(tmp_path):
     for accepted, total, percent in rates:
         assert 0 <= int(accepted) <= int(total) and float(percent) == pytest.approx(
             100 * int(accepted) / max(int(total), 1), abs=0.05)
-    for source in ("noise", "grey"):  # the gate turns down every pose of a generated image
-        accepted, total = re.search(rf"  - {source}: (\d+) / (\d+) foreign poses accepted", printed).groups()
-        assert int(accepted) == 0 and int(total) >= 1
+    for source in ("noise", "grey"):  # the gate turns down every pose PnP gives a generated image
+        line = re.search(rf"  - {source}: (\d+) / (\d+) foreign poses accepted", printed)
+        poses = int(groups[source][1])
+        assert (int(line[1]), int(line[2])) == (0, poses) if poses else line is None
     # the same pairs on the maps compressed to pq16, in records of their own: the float16 scoring is unchanged
     assert printed.startswith("maps in float16\n") and "maps in" not in compressed
     assert compressed != printed.split("\n", 1)[1]  # the decoded descriptors match otherwise

@@ -15,12 +15,21 @@ from gsff_plugin.baselines import SELECTORS
 from gsff_plugin.build.select import select_map_gaussians
 from gsff_plugin.config import BuildConfig, RunSettings
 from gsff_plugin.errors import InvalidConfigError
+from gsff_plugin.features import get_extractor
 from gsff_plugin.pipelines.build import build_map
 from gsff_plugin.synthetic import make_scene
 
 CONFIG = BuildConfig.preset("plug", select={"anchors": 300, "k": 8}, register={"max_size": 96},
                             refine_points={"enabled": False})  # maps = their selections
 CPU = RunSettings(device="cpu")
+
+
+def resolved(config: BuildConfig) -> BuildConfig:
+    """``config`` with what its "auto" register settings resolve to on this CPU (as build.json records them)."""
+    register = config.register
+    extractor = get_extractor(register.extractor, "cpu", register.precision, register.feature_backend)
+    return config.with_(register={"precision": extractor.precision, "feature_backend": extractor.backend,
+                                  "sample_at": "centre"})
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +49,7 @@ def test_a_baseline_map_is_its_selection_with_the_builders_record(scene_dir, tmp
     np.testing.assert_array_equal(gsff_map.xyz, expected.gaussians.means.double().numpy())
     record = json.loads((tmp_path / "map" / "build.json").read_text())
     assert record["config"]["selector"] == selector and record["config"]["method"] == "plug"
-    ran = CONFIG.with_(register={"precision": "float32", "sample_at": "centre"})  # what "auto" resolved to
-    assert BuildConfig.from_dict(record["config"]) == ran
+    assert BuildConfig.from_dict(record["config"]) == resolved(CONFIG)
     assert set(record["stats"]["inputs"]["sha256"]) == {"gaussians.ply", *(p.name for p in colmap.iterdir())}
     np.testing.assert_array_equal(read_map(tmp_path / "map").xyz, gsff_map.xyz)
 
@@ -65,8 +73,7 @@ def test_main_builds_a_named_conf_and_returns_the_map_folder(scene_dir, tmp_path
     out = main(conf, *inputs(scene_dir), tmp_path / "map", run=CPU)
     assert out == tmp_path / "map"
     record = json.loads((out / "build.json").read_text())
-    assert BuildConfig.from_dict(record["config"]) == CONFIG.with_(register={"precision": "float32",
-                                                                            "sample_at": "centre"})
+    assert BuildConfig.from_dict(record["config"]) == resolved(CONFIG)
     colmap, images, gaussians = inputs(scene_dir)
     expected = select_map_gaussians(load_gaussians(gaussians), load_views(colmap, images, max_size=96), "plug",
                                     CONFIG.split, CONFIG.aggregate, CONFIG.select)
