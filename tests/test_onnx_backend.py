@@ -206,7 +206,8 @@ def test_the_runtimes_telemetry_is_off_and_leaves_nothing_in_tmpdir(pair, cache,
 
     pair[1].detect(torch.rand(3, 64, 64), 16)  # the keypoint graph exported into the cache
     (exported,) = cache.glob("onnx/disk-sparse-*.onnx")
-    env = {key: value for key, value in os.environ.items() if key != onnx.TELEMETRY_ENV}
+    # without CI too: ONNX Runtime keeps its telemetry off where CI is set
+    env = {key: value for key, value in os.environ.items() if key not in (onnx.TELEMETRY_ENV, "CI")}
     (bare := tmp_path / "bare").mkdir()
     (mine := tmp_path / "package").mkdir()
     subprocess.run([sys.executable, "-c", TELEMETRY_PROBE, "bare", str(exported)], env={**env, "TMPDIR": str(bare)},
