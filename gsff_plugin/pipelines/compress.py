@@ -43,11 +43,11 @@ def compress_folder(map_dir: str | Path, out_dir: str | Path, codec: str, seed: 
     (``Observations.strongest``), the files a build with ``export.track_views`` = ``track_views`` writes; a map
     whose export already keeps fewer (``export.track_views`` below it) is refused. 0: the export as it is."""
     map_dir, out_dir = Path(map_dir), Path(out_dir)
+    if track_views < 0:
+        raise InvalidConfigError(f"--track-views {track_views}: give the views to keep per point (0: all it has)")
     check_output(out_dir, overwrite, marker=BUILD_FILE, inputs=[("map folder", map_dir)], kind="map folder")
     gsff_map = read_map(map_dir)
     capped = int(gsff_map.config.get("export", {}).get("track_views", 0))
-    if track_views < 0:
-        raise InvalidConfigError(f"--track-views {track_views}: give the views to keep per point (0: all it has)")
     if capped and track_views > capped:
         raise InvalidConfigError(
             f"{out_dir} is not written: the hloc export of {map_dir} keeps at most {capped} views per point (its "
