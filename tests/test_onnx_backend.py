@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -202,8 +203,6 @@ else:
 
 def test_the_runtimes_telemetry_is_off_and_leaves_nothing_in_tmpdir(pair, cache, tmp_path):
     # oracle: ONNX Runtime imported bare, without the variable, keeps its session file in TMPDIR
-    import subprocess
-
     pair[1].detect(torch.rand(3, 64, 64), 16)  # the keypoint graph exported into the cache
     (exported,) = cache.glob("onnx/disk-sparse-*.onnx")
     # without CI too: ONNX Runtime keeps its telemetry off where CI is set
